@@ -20,7 +20,10 @@ gives medians after warm-up. A precision check plans the same states in float32 
 scores both plans with the float32 model: the bfloat16 gap is compared with float32's own
 seed-to-seed spread.
 
-    python benchmarks/planner.py [--threads 2] [--rounds 15] [--no-compile]
+    python benchmarks/planner.py [--threads 2] [--rounds 15] [--no-compile] [--variants A,B]
+
+The OpenMP wait policy is read once, when torch loads: ``OMP_WAIT_POLICY`` from the environment
+(PASSIVE when unset). ``benchmarks/omp_wait_policy.py`` compares policies in child processes.
 
 The "CPU ms" column is the process CPU time per plan (all threads): on a shared machine it
 shows how much of the wall time was spent computing rather than waiting for a core.
@@ -34,6 +37,7 @@ import os
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
+import json
 import statistics
 import time
 
@@ -219,11 +223,22 @@ def main():
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument(
+        "--variants",
+        help="comma-separated names (or parts of names) of the rows to run; "
+        "the precision check is skipped",
+    )
+    parser.add_argument("--json", help="also write {variant: median ms} to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     world_model, critic, prior = make_networks()
     variants = make_variants(world_model, critic, prior, not args.no_compile)
-    obs = torch.randn(1, OBS)
+    if args.variants:
+        wanted = args.variants.split(",")
+        variants = {k: v for k, v in variants.items() if any(w.strip() in k for w in wanted)}
+        if not variants:
+            parser.error(f"--variants {args.variants!r} matches none of the variant names")
+    obs, spec = torch.randn(1, OBS), Bounded(-1.0, 1.0, shape=(ACT,))
     for planner in variants.values():  # warm-up (and compilation)
         for _ in range(args.warmup):
             plan_once(planner, world_model, obs)
@@ -236,9 +251,13 @@ def main():
             cpu[name].append(time.process_time() - start_cpu)
     ms = {name: 1e3 * statistics.median(t) for name, t in wall.items()}
     cpu_ms = {name: 1e3 * statistics.median(t) for name, t in cpu.items()}
-    reference = variants["value | protocol loop | fp32 eager"]
-    flops = plan_flops(lambda o: reference.plan(o), obs)
-    q_flops = plan_flops(lambda o: variants["q | protocol loop | fp32 eager"].plan(o), obs)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(ms, f, indent=1)
+    flops, q_flops = (
+        plan_flops(DPGuidedMPPIPlanner(world_model, critic, spec, prior=prior, **kw).plan, obs)
+        for kw in (BUDGET, {**BUDGET, "terminal": "q"})
+    )
     gflops = {dt: matmul_gflops(dt) for dt in (torch.float32, torch.bfloat16)}
     floor = {dt: flops / g / 1e6 for dt, g in gflops.items()}
 
@@ -263,10 +282,8 @@ def main():
     print(header + "\n" + "-" * len(header))
     for name, value in ms.items():
         own_floor = floor[torch.bfloat16 if "bf16" in name else torch.float32]
-        print(
-            f"{name:58s} {value:8.1f} {cpu_ms[name]:7.1f} {ms[TORCHRL] / value:11.1f}x "
-            f"{value / own_floor:7.1f}x"
-        )
+        speedup = f"{ms[TORCHRL] / value:11.1f}x" if TORCHRL in ms else f"{'-':>12s}"
+        print(f"{name:58s} {value:8.1f} {cpu_ms[name]:7.1f} {speedup} {value / own_floor:7.1f}x")
     print("(x floor: against the fp32 floor for fp32 rows, the bf16 floor for bf16 rows)")
     for q, v in (
         ("q | protocol loop | fp32 eager", "value | protocol loop | fp32 eager"),
@@ -277,6 +294,8 @@ def main():
                 f"q / value terminal, {v.split(' | ', 1)[1]}: {ms[q] / ms[v]:.2f}x "
                 "(paper Table 3: 85.75 / 29.54 s = 2.90x)"
             )
+    if args.variants:
+        return
     candidate = variants.get(HEADLINE, variants["value | fused | bf16 eager"])
     print(
         f"\nprecision check, {HEADLINE if HEADLINE in variants else 'bf16 eager'} vs the fp32 "

@@ -295,13 +295,14 @@ class FusedModel(nn.Module):
     def __init__(self):
         super().__init__()
         self.drop = nn.Dropout(0.5)
-        self.fused_calls = 0
+        self.fused_calls, self.step_rows = 0, []
 
     def encode(self, obs):
         return self.drop(obs)
 
     def next_and_reward(self, z, a):
         self.fused_calls += 1
+        self.step_rows.append(z)
         return LQRModel().next(z, a), LQRModel().reward(z, a)
 
     def next(self, z, a):  # used only to continue prior chunks
@@ -321,8 +322,8 @@ def test_custom_module_uses_fused_step_and_eval_mode():
 
 
 def test_prior_candidates_are_imagined_once_per_call():
-    """The prior's sequences are fixed for the call and the model is deterministic: their scores
-    come from one rollout, not one per iteration (only the Gaussian candidates are re-imagined)."""
+    """The prior's sequences are fixed for the call and the model is deterministic: they are
+    imagined once, in the first iteration's batch (only the Gaussian candidates are re-imagined)."""
     model = FusedModel()
     planner = DPGuidedMPPIPlanner(
         model,
@@ -335,7 +336,8 @@ def test_prior_candidates_are_imagined_once_per_call():
         iterations=3,
     )
     planner.plan(X0)
-    assert model.fused_calls == (1 + 3) * 4  # (prior once + 3 iterations) x H steps
+    rows = [len(z) for z in model.step_rows[:: planner.horizon]]  # rows of each iteration
+    assert rows == [len(X0) * 32, len(X0) * 24, len(X0) * 24]  # all, then the Gaussian ones
 
 
 def test_actor_prior_and_bad_arguments():

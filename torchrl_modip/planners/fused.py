@@ -72,16 +72,27 @@ def _affine(x: Tensor, w: Tensor, b: Tensor) -> Tensor:
     return torch.baddbmm(b, x, w)
 
 
+def _layer_norm(x: Tensor, eps: float, gain: Tensor, shift: Tensor) -> Tensor:
+    """LayerNorm with both moments from one pass over the row (``var = E[x²] − E[x]²``, in
+    float32): compiled, one read of the input fewer than ``F.layer_norm``'s two-pass variance."""
+    h = x.float()
+    mean = h.mean(-1, keepdim=True)
+    var = (h * h).mean(-1, keepdim=True) - mean * mean
+    return (h - mean) * torch.rsqrt(var.clamp(min=0.0) + eps) * gain + shift
+
+
 def _apply(x: Tensor, kind: _LayerKind, gain: Tensor | None, shift: Tensor | None) -> Tensor:
+    """LayerNorm and activation after a Linear, in float32, returned in ``x``'s dtype."""
+    dtype = x.dtype
     if kind.layer_norm_eps is not None:
-        x = F.layer_norm(x, x.shape[-1:], eps=kind.layer_norm_eps) * gain + shift
+        x = _layer_norm(x, kind.layer_norm_eps, gain, shift)
     if kind.act == "mish":
-        return _mish(x)
-    if kind.act == "elu":
-        return F.elu(x)
-    if kind.act == "simnorm":
-        return F.softmax(x.unflatten(-1, (-1, kind.simnorm_dim)), dim=-1).flatten(-2)
-    return x
+        x = _mish(x)
+    elif kind.act == "elu":
+        x = F.elu(x)
+    elif kind.act == "simnorm":
+        x = F.softmax(x.unflatten(-1, (-1, kind.simnorm_dim)), dim=-1).flatten(-2)
+    return x.to(dtype)
 
 
 class _HeadStack:

@@ -205,12 +205,19 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         self._buffers_key, self._actions, self._noise = None, None, None
 
     def _bind_evaluators(self) -> None:
-        """The rollout and terminal-value functions: fused, compiled protocol, or protocol.
+        """The rollout and terminal-value functions (fused, compiled protocol, or protocol) and
+        the prior's sampler (compiled with ``compile=True``).
 
         Compiled units stay small (one imagined step, or one protocol rollout): compiling the
         whole scoring (H steps and the value) as one graph was measured no faster, its many
         live activation buffers being allocated afresh on every call.
         """
+        self._sample_chunks = None if self.prior is None else self.prior.sample_chunks
+        if self._compile and self.prior is not None:
+            # Eager's random-number stream: a seed gives the same proposals compiled or not.
+            self._sample_chunks = torch.compile(
+                self._sample_chunks, dynamic=False, options={"fallback_random": True}
+            )
         if self._fused is not None:
             self._rollout, self._value = self._fused.rollout, self._fused.value
             return
@@ -221,7 +228,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
 
     def __getstate__(self) -> dict:  # compiled functions do not pickle: rebuilt on load
         state = dict(super().__getstate__())
-        for key in ("_rollout", "_value"):
+        for key in ("_rollout", "_value", "_sample_chunks"):
             state.pop(key, None)
         return state
 
@@ -303,19 +310,21 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         scores = z.new_empty(batch, n, dtype=torch.float32)  # Eq. (6) without a "q" terminal
         z_end = z.new_empty(batch, n, z.shape[-1])  # z_H per candidate, for a "q" terminal
         if n_prior:
-            # The prior's sequences are drawn once per call and the model is deterministic:
-            # imagine them once, not in every iteration (a "q" terminal, which samples the
-            # prior, is still drawn afresh in every iteration, as for all candidates).
-            actions[:, :, :n_prior] = prior = self._prior_sequences(z, n_prior)
-            self._imagine_into(scores[:, :n_prior], z_end[:, :n_prior], z, prior)
+            actions[:, :, :n_prior] = self._prior_sequences(z, n_prior)
         warm_start, std = mean, torch.full_like(mean, self.max_std)
         failed = torch.zeros(batch, dtype=torch.bool, device=z.device)
-        for _ in range(self.iterations):
+        for i in range(self.iterations):
             if n > n_prior:
                 torch.randn(noise.shape, out=noise, device=noise.device)
                 noise.mul_(std.unsqueeze(2)).add_(mean.unsqueeze(2))
-                actions[:, :, n_prior:] = gaussian = self._clamp(noise)
-                self._imagine_into(scores[:, n_prior:], z_end[:, n_prior:], z, gaussian)
+                actions[:, :, n_prior:] = self._clamp(noise)
+            # The prior's sequences are drawn once per call and the model is deterministic:
+            # they are imagined with the first iteration's candidates, in the same batch, and
+            # not again (a "q" terminal, which samples the prior, is still drawn afresh in
+            # every iteration, as for all candidates).
+            new = slice(0 if i == 0 else n_prior, n)
+            if new.start < n:
+                self._imagine_into(scores[:, new], z_end[:, new], z, actions[:, :, new])
             returns = self._add_q_terminal(scores, z_end)
             finite = returns.isfinite()
             failed |= ~finite.any(dim=1)
@@ -352,7 +361,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         # Eq. (1): Q(z_H, pi(z_H)) with the prior sampled at every candidate's terminal latent
         # (outside the compiled rollout: the prior draws random numbers).
         z = z.reshape(-1, z.shape[-1])  # the chunk-policy protocol takes [rows, D]
-        action = self._clamp(self.prior.sample_chunks(z, 1)[:, 0, 0])
+        action = self._clamp(self._sample_chunks(z, 1)[:, 0, 0])
         q = self.critic.q(z, action).view(ret.shape).float()
         return ret + self.gamma**self.horizon * q
 
@@ -385,13 +394,13 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         A chunk shorter than H is continued from the latent reached after executing it.
         """
         batch, adim = z.shape[0], self.action_dim
-        chunk = self._clamp(self.prior.sample_chunks(z, n).float())  # [B, n, H_pi, A]
+        chunk = self._clamp(self._sample_chunks(z, n).float())  # [B, n, H_pi, A]
         pieces, length = [chunk], chunk.shape[2]
         z = z.repeat_interleave(n, dim=0)
         while length < self.horizon:
             for a in pieces[-1].reshape(batch * n, -1, adim).unbind(1):
                 z = self.world_model.next(z, a)
-            chunk = self._clamp(self.prior.sample_chunks(z, 1)[:, 0].float())
+            chunk = self._clamp(self._sample_chunks(z, 1)[:, 0].float())
             pieces.append(chunk.view(batch, n, -1, adim))
             length += chunk.shape[1]
         return torch.cat(pieces, dim=2)[:, :, : self.horizon].permute(2, 0, 1, 3)
