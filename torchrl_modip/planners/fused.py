@@ -31,7 +31,12 @@ from torchrl_modip.nn import NormedLinear, SimNorm
 
 
 def _mish(x: Tensor) -> Tensor:
-    """Mish(x) = x tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1); e^x is capped (Mish(x) = x)."""
+    """Mish(x) = x tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1); e^x is capped (Mish(x) = x).
+
+    The rewritten form is for ``torch.compile``, which fuses it into one pass; eager, its five
+    elementwise ops are slower than ATen's single Mish kernel."""
+    if not torch.compiler.is_compiling():
+        return F.mish(x)
     e = torch.exp(x.clamp(max=20.0)) + 1
     return x - 2 * x / (e * e + 1)
 
@@ -73,8 +78,10 @@ def _affine(x: Tensor, w: Tensor, b: Tensor) -> Tensor:
 
 
 def _layer_norm(x: Tensor, eps: float, gain: Tensor, shift: Tensor) -> Tensor:
-    """LayerNorm with both moments from one pass over the row (``var = E[x²] − E[x]²``, in
-    float32): compiled, one read of the input fewer than ``F.layer_norm``'s two-pass variance."""
+    """LayerNorm; compiled, with both moments from one pass over the row (``var = E[x²] − E[x]²``
+    in float32): one read of the input fewer than ``F.layer_norm``'s two-pass variance."""
+    if not torch.compiler.is_compiling():  # eager: one ATen kernel beats the composite
+        return F.layer_norm(x, x.shape[-1:], eps=eps) * gain + shift
     h = x.float()
     mean = h.mean(-1, keepdim=True)
     var = (h * h).mean(-1, keepdim=True) - mean * mean
