@@ -1,4 +1,5 @@
-"""Planner milliseconds per plan under OpenMP's PASSIVE and ACTIVE wait policies.
+"""Planner milliseconds per plan under OpenMP's wait policies: unset (libgomp's default), PASSIVE
+and ACTIVE.
 
 The policy is read once, when torch loads, so each measurement is a child process running
 ``benchmarks/planner.py --variants ...``; the children alternate between the policies, and the
@@ -6,7 +7,8 @@ table gives the median over all their rounds. PASSIVE threads sleep between para
 on a VM waking a sleeping vCPU takes far longer than the planner's small kernels, and a plan
 has a few hundred parallel regions (one per matmul and fused kernel). ACTIVE threads spin
 instead: the right choice when the planner has its cores to itself, the wrong one when other
-processes (a parallel collector, a second job) need them.
+processes (a parallel collector, a second job) need them. Unset, libgomp spins for a while and
+then sleeps.
 
     python benchmarks/omp_wait_policy.py [--threads 2] [--children 3] [--rounds 8]
 """
@@ -24,7 +26,7 @@ from pathlib import Path
 
 PLANNER = Path(__file__).with_name("planner.py")
 VARIANTS = "value | fused | bf16 compiled,value | fused | fp32 compiled"
-POLICIES = ("PASSIVE", "ACTIVE")
+POLICIES = ("unset", "PASSIVE", "ACTIVE")
 
 
 def run_child(policy: str, threads: int, rounds: int, variants: str) -> dict[str, float]:
@@ -32,7 +34,11 @@ def run_child(policy: str, threads: int, rounds: int, variants: str) -> dict[str
         out = Path(tmp) / "ms.json"
         cmd = [sys.executable, str(PLANNER), "--threads", str(threads), "--rounds", str(rounds)]
         cmd += ["--variants", variants, "--json", str(out)]
-        env = {**os.environ, "OMP_WAIT_POLICY": policy}
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        if policy == "unset":
+            env["BENCH_OMP_WAIT_POLICY_UNSET"] = "1"  # planner.py would default to PASSIVE
+        else:
+            env["OMP_WAIT_POLICY"] = policy
         subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL)
         return json.loads(out.read_text())
 
@@ -54,12 +60,12 @@ def main():
         f"\nthreads: {args.threads}; median over {args.children} children per policy "
         f"(ms per plan; each child's value is its own median of {args.rounds} plans)"
     )
-    header = f"{'variant':40s} {'PASSIVE':>9s} {'ACTIVE':>9s} {'PASSIVE/ACTIVE':>15s}"
+    header = f"{'variant':32s}" + "".join(f"{p:>9s}" for p in POLICIES) + "  PASSIVE/ACTIVE"
     print(header + "\n" + "-" * len(header))
     for name in medians["PASSIVE"]:
-        passive = statistics.median(medians["PASSIVE"][name])
-        active = statistics.median(medians["ACTIVE"][name])
-        print(f"{name:40s} {passive:9.1f} {active:9.1f} {passive / active:14.2f}x")
+        ms = {p: statistics.median(medians[p][name]) for p in POLICIES}
+        row = "".join(f"{ms[p]:9.1f}" for p in POLICIES)
+        print(f"{name:32s}{row} {ms['PASSIVE'] / ms['ACTIVE']:14.2f}x")
 
 
 if __name__ == "__main__":

@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+if not os.environ.pop("BENCH_OMP_WAIT_POLICY_UNSET", ""):  # set by omp_wait_policy.py
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import json
@@ -265,7 +266,7 @@ def main():
         cpu_name = next((ln.split(":", 1)[1].strip() for ln in f if "model name" in ln), "?")
     print(
         f"CPU: {cpu_name} ({os.cpu_count()} logical CPUs); torch {torch.__version__}; "
-        f"threads: {args.threads}; OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']}; "
+        f"threads: {args.threads}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
         f"load average before/after: {LOAD_BEFORE} / {os.getloadavg()}"
     )
     print(f"budget: {BUDGET}, latent {LATENT}, width {WIDTH}, DP 5 denoising steps, chunk 4")
