@@ -222,6 +222,40 @@ def test_sparse_task_kitchen(tmp_path):
     assert results["env_steps"] == 40
 
 
+def test_same_seed_same_run(minari_root, tmp_path):
+    """Seeds make runs reproducible on CPU: two runs of one config give the same results."""
+    runs = [
+        MODIPTrainer(hopper_cfg(minari_root, tmp_path / str(i), f"seed={seed}")).train()
+        for i, seed in enumerate((3, 3, 4))
+    ]
+    for key in ("bc", "modip", "policy_only", "history"):
+        assert runs[0][key] == runs[1][key], key
+    assert runs[0]["history"] != runs[2]["history"]  # and the seed matters
+
+
+def test_compiled_bfloat16_planner_follows_training(minari_root, tmp_path):
+    """``planner.compile=true planner.precision=bfloat16`` runs the whole loop on the fused,
+    compiled evaluator, which scores with the networks' current weights."""
+    cfg = hopper_cfg(minari_root, tmp_path, "planner.compile=true", "planner.precision=bfloat16")
+    trainer = MODIPTrainer(cfg)
+    results = trainer.train()
+    assert results["env_steps"] == 40 and results["updates"] == 20
+    fused, wm = trainer.eval_planner._fused, trainer.agent.world_model
+    assert fused is not None and fused.compile  # the fast path, not the protocol loop
+    z = wm.encode(torch.randn(32, trainer.agent.obs_dim)).detach()
+    actions = torch.rand(cfg.planner.horizon, 32, trainer.agent.action_dim) * 2 - 1
+    with torch.no_grad():
+        for _ in range(2):  # as trained, then after an update of the reward head
+            rewards, z_end = fused.rollout(z, actions)
+            zk = z
+            for reward, a in zip(rewards, actions):
+                expected = wm.reward(zk, a).squeeze(-1)
+                torch.testing.assert_close(reward, expected, atol=0.05, rtol=0.05)
+                zk = wm.next(zk, a)
+            torch.testing.assert_close(z_end.float(), zk, atol=0.05, rtol=0.05)
+            wm.reward_head[-1].bias.add_(1.0)
+
+
 @pytest.mark.parametrize(
     "ablation",
     ["policy_only", "terminal_q", "prior_mlp", "no_offline_pretrain", "policy_coupled_targets"],
