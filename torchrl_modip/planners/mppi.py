@@ -123,9 +123,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             on CPUs with AMX; the fused evaluator casts its weights instead); returns, means and
             stds stay float32. ``None``: full precision.
         compile: ``torch.compile`` the rollout (Eq. (6) without the ``"q"`` terminal's prior
-            samples). Compiles once per batch size and process (twice with a prior: its
-            candidates are rolled out on their own, once per call) (a pickled planner, e.g. in a
-            multi-process collector's worker, compiles again): seconds to tens of seconds on CPU.
+            samples) and the prior's sampler (with eager's random stream: a seed gives the same
+            plans compiled or not). Compiles per batch size and process (the rollout twice with
+            a prior: the first iteration also imagines the prior's candidates; a pickled
+            planner, e.g. in a multi-process collector's worker, compiles again): seconds to
+            tens of seconds on CPU.
         fused: evaluate a :class:`~torchrl_modip.modules.LatentWorldModel` and
             :class:`~torchrl_modip.modules.Critic` with :class:`FusedLatentRollout` (the same
             functions in fewer, larger ops); other objects always go through the protocol.
