@@ -23,7 +23,12 @@ seed-to-seed spread.
     python benchmarks/planner.py [--threads 2] [--rounds 15] [--no-compile] [--variants A,B]
 
 The OpenMP wait policy is read once, when torch loads: ``OMP_WAIT_POLICY`` from the environment
-(PASSIVE when unset). ``benchmarks/omp_wait_policy.py`` compares policies in child processes.
+(PASSIVE when unset). ``benchmarks/process_settings.py`` compares policies and malloc settings
+in child processes.
+
+The "faults" column is the median number of minor page faults per plan: with glibc's defaults
+(``--malloc glibc``) the planner's freed activation buffers go back to the kernel and are
+faulted in again (see torchrl_modip/runtime.py).
 
 The "CPU ms" column is the process CPU time per plan (all threads): on a shared machine it
 shows how much of the wall time was spent computing rather than waiting for a core.
@@ -34,11 +39,12 @@ from __future__ import annotations
 
 import os
 
-if not os.environ.pop("BENCH_OMP_WAIT_POLICY_UNSET", ""):  # set by omp_wait_policy.py
+if not os.environ.pop("BENCH_OMP_WAIT_POLICY_UNSET", ""):  # set by process_settings.py
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import argparse
 import json
+import resource
 import statistics
 import time
 
@@ -53,6 +59,7 @@ from torchrl.modules.planners import MPPIPlanner
 
 from torchrl_modip.modules import Critic, DiffusionChunkPolicy, LatentWorldModel
 from torchrl_modip.planners import DPGuidedMPPIPlanner
+from torchrl_modip.runtime import keep_freed_memory
 
 OBS, ACT, LATENT, WIDTH, GAMMA = 17, 6, 50, 512, 0.99
 LOAD_BEFORE = os.getloadavg()
@@ -158,6 +165,11 @@ def make_variants(world_model, critic, prior, compile_: bool) -> dict:
     return variants
 
 
+def minflt() -> int:
+    """Minor page faults of this process so far."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def plan_once(planner, world_model, obs):
     if isinstance(planner, DPGuidedMPPIPlanner):
         return planner.plan(obs)
@@ -230,8 +242,16 @@ def main():
         "the precision check is skipped",
     )
     parser.add_argument("--json", help="also write {variant: median ms} to this file")
+    parser.add_argument(
+        "--malloc",
+        choices=("keep", "glibc"),
+        default="keep",
+        help="keep: torchrl_modip.runtime.keep_freed_memory(), as the entry points do; "
+        "glibc: the C library's defaults",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    kept = args.malloc == "keep" and keep_freed_memory()
     world_model, critic, prior = make_networks()
     variants = make_variants(world_model, critic, prior, not args.no_compile)
     if args.variants:
@@ -243,15 +263,17 @@ def main():
     for planner in variants.values():  # warm-up (and compilation)
         for _ in range(args.warmup):
             plan_once(planner, world_model, obs)
-    wall, cpu = {name: [] for name in variants}, {name: [] for name in variants}
+    wall, cpu, faults = ({name: [] for name in variants} for _ in range(3))
     for _ in range(args.rounds):
         for name, planner in variants.items():
-            start, start_cpu = time.perf_counter(), time.process_time()
+            start, start_cpu, start_faults = time.perf_counter(), time.process_time(), minflt()
             plan_once(planner, world_model, obs)
             wall[name].append(time.perf_counter() - start)
             cpu[name].append(time.process_time() - start_cpu)
+            faults[name].append(minflt() - start_faults)
     ms = {name: 1e3 * statistics.median(t) for name, t in wall.items()}
     cpu_ms = {name: 1e3 * statistics.median(t) for name, t in cpu.items()}
+    faults = {name: statistics.median(f) for name, f in faults.items()}
     if args.json:
         with open(args.json, "w") as f:
             json.dump(ms, f, indent=1)
@@ -267,7 +289,8 @@ def main():
     print(
         f"CPU: {cpu_name} ({os.cpu_count()} logical CPUs); torch {torch.__version__}; "
         f"threads: {args.threads}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY', 'unset')}; "
-        f"load average before/after: {LOAD_BEFORE} / {os.getloadavg()}"
+        f"load average before/after: {LOAD_BEFORE} / {os.getloadavg()}; malloc: "
+        f"{'freed memory kept (keep_freed_memory)' if kept else 'glibc defaults'}"
     )
     print(f"budget: {BUDGET}, latent {LATENT}, width {WIDTH}, DP 5 denoising steps, chunk 4")
     print(
@@ -279,12 +302,18 @@ def main():
         f"floor = FLOPs / throughput: fp32 {floor[torch.float32]:.1f} ms, "
         f"bf16 {floor[torch.bfloat16]:.1f} ms\n"
     )
-    header = f"{'variant':58s} {'ms/plan':>8s} {'CPU ms':>7s} {'TorchRL/this':>12s} {'x floor':>8s}"
+    header = (
+        f"{'variant':58s} {'ms/plan':>8s} {'CPU ms':>7s} {'faults':>7s} {'TorchRL/this':>12s} "
+        f"{'x floor':>8s}"
+    )
     print(header + "\n" + "-" * len(header))
     for name, value in ms.items():
         own_floor = floor[torch.bfloat16 if "bf16" in name else torch.float32]
         speedup = f"{ms[TORCHRL] / value:11.1f}x" if TORCHRL in ms else f"{'-':>12s}"
-        print(f"{name:58s} {value:8.1f} {cpu_ms[name]:7.1f} {speedup} {value / own_floor:7.1f}x")
+        print(
+            f"{name:58s} {value:8.1f} {cpu_ms[name]:7.1f} {faults[name]:7.0f} {speedup} "
+            f"{value / own_floor:7.1f}x"
+        )
     print("(x floor: against the fp32 floor for fp32 rows, the bf16 floor for bf16 rows)")
     for q, v in (
         ("q | protocol loop | fp32 eager", "value | protocol loop | fp32 eager"),

@@ -33,6 +33,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError
+from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import (
     ConfigError,
     MODIPTrainer,
@@ -134,6 +135,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(arg in ("-h", "--help", "help") for arg in argv):
         print(__doc__)
         return 0
+    keep_freed_memory()  # the planner's buffers are not page-faulted on every plan
     try:
         cfg = compose_config(argv)
         if cfg.resume:

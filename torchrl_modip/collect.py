@@ -38,6 +38,7 @@ from torchrl_modip.cli import parse_key_values
 from torchrl_modip.data.errors import DatasetError
 from torchrl_modip.data.loaders import flat_observation, minari_root, parse_minari_id
 from torchrl_modip.envs import make_gym_env
+from torchrl_modip.runtime import keep_freed_memory
 
 USAGE = (
     "usage: python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> "
@@ -182,6 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(arg in ("-h", "--help", "help") for arg in argv):
         print(f"{USAGE}\n\n{__doc__}")
         return 0
+    keep_freed_memory()  # the planner's buffers are not page-faulted on every plan
     try:
         collect(**parse_args(argv))
     except (ValueError, FileNotFoundError, ImportError) as err:

@@ -16,6 +16,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from torchrl_modip.cli import parse_key_values
+from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 
 USAGE = (
@@ -88,6 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(arg in ("-h", "--help", "help") for arg in argv):
         print(USAGE)
         return 0
+    keep_freed_memory()  # the planner's buffers are not page-faulted on every plan
     try:
         summary = run(**parse_args(argv))
     except (ValueError, FileNotFoundError) as err:
