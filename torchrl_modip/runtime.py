@@ -5,7 +5,7 @@ fused kernel writes a fresh one; PyTorch has no caching allocator on CPU). glibc
 buffers of that size back to the kernel when they are freed (``mmap`` chunks, or by trimming the
 heap top), so the next plan takes a page fault for every 4 KiB page again. Measured with the
 paper's planner budget on the 2-vCPU machine: 270 to 29,000 minor faults per plan depending on
-the process's heap history, and plans up to 1.5× slower; with freed memory kept, 0 faults.
+the process's heap history, and plans 1.2–1.5× slower; with freed memory kept, 0 faults.
 """
 
 from __future__ import annotations
