@@ -273,7 +273,7 @@ def main():
             faults[name].append(minflt() - start_faults)
     ms = {name: 1e3 * statistics.median(t) for name, t in wall.items()}
     cpu_ms = {name: 1e3 * statistics.median(t) for name, t in cpu.items()}
-    faults = {name: statistics.median(f) for name, f in faults.items()}
+    faults_per_plan = {name: statistics.median(f) for name, f in faults.items()}
     if args.json:
         with open(args.json, "w") as f:
             json.dump(ms, f, indent=1)
@@ -311,7 +311,7 @@ def main():
         own_floor = floor[torch.bfloat16 if "bf16" in name else torch.float32]
         speedup = f"{ms[TORCHRL] / value:11.1f}x" if TORCHRL in ms else f"{'-':>12s}"
         print(
-            f"{name:58s} {value:8.1f} {cpu_ms[name]:7.1f} {faults[name]:7.0f} {speedup} "
+            f"{name:58s} {value:8.1f} {cpu_ms[name]:7.1f} {faults_per_plan[name]:7.0f} {speedup} "
             f"{value / own_floor:7.1f}x"
         )
     print("(x floor: against the fp32 floor for fp32 rows, the bf16 floor for bf16 rows)")

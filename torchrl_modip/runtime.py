@@ -24,8 +24,8 @@ def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
 
     Allocations up to 32 MiB come from the heap, and up to ``trim_threshold`` bytes of free
     heap are kept. Larger allocations, such as replay buffers, are still mapped and unmapped on
-    their own. Returns ``False``, changing nothing, where the C library is not glibc (macOS,
-    musl) or refuses the values.
+    their own. Returns ``False`` where the C library is not glibc (macOS, musl: nothing is
+    changed) or refuses a value.
     """
     name = ctypes.util.find_library("c")
     try:

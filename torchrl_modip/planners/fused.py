@@ -89,7 +89,8 @@ def _layer_norm(x: Tensor, eps: float, gain: Tensor, shift: Tensor) -> Tensor:
 
 
 def _apply(x: Tensor, kind: _LayerKind, gain: Tensor | None, shift: Tensor | None) -> Tensor:
-    """LayerNorm and activation after a Linear, in float32, returned in ``x``'s dtype."""
+    """LayerNorm and activation after a Linear, returned in ``x``'s dtype (compiled, computed
+    in float32)."""
     dtype = x.dtype
     if kind.layer_norm_eps is not None:
         x = _layer_norm(x, kind.layer_norm_eps, gain, shift)
