@@ -196,17 +196,29 @@ def test_d4rl_with_next_observations(tmp_path):
     assert td["next", "done"][:, 0].nonzero().flatten().tolist() == [3, 8, 11]
 
 
-def test_d4rl_without_next_observations_drops_episode_ends(tmp_path):
+def test_d4rl_without_next_observations_keeps_terminations(tmp_path):
     arrays = _d4rl_arrays(with_next=False)
     td = load_d4rl_hdf5(_write_hdf5(tmp_path / "d.hdf5", arrays))
-    kept = [0, 1, 2, 4, 5, 6, 7, 9, 10]  # rows 3, 8, 11 end episodes: no successor in the file
+    # Row 3 terminates: kept, its own observation fills the next one (masked in any target).
+    # Rows 8 (time-out) and 11 (end of file) have no successor in the file: dropped.
+    kept = [0, 1, 2, 3, 4, 5, 6, 7, 9, 10]
+    successor = [1, 2, 3, 3, 5, 6, 7, 8, 10, 11]
     obs = torch.from_numpy(arrays["observations"])
     assert torch.equal(td["observation"], obs[kept])
-    assert torch.equal(td["next", "observation"], obs[[k + 1 for k in kept]])
+    assert torch.equal(td["next", "observation"], obs[successor])
     assert torch.equal(td["action"], torch.from_numpy(arrays["actions"])[kept])
-    assert td["episode"].tolist() == [0, 0, 0, 1, 1, 1, 1, 2, 2]
-    assert not td["next", "terminated"].any()
-    assert td["next", "done"][:, 0].tolist() == [0, 0, 1, 0, 0, 0, 1, 0, 1]
+    assert torch.equal(td["next", "reward"][:, 0], torch.from_numpy(arrays["rewards"])[kept])
+    assert td["episode"].tolist() == [0] * 4 + [1] * 4 + [2] * 2
+    assert td["next", "terminated"][:, 0].nonzero().flatten().tolist() == [3]
+    assert td["next", "truncated"][:, 0].nonzero().flatten().tolist() == [7, 9]
+    assert td["next", "done"][:, 0].nonzero().flatten().tolist() == [3, 7, 9]
+
+
+def test_d4rl_terminal_last_row_is_kept(tmp_path):
+    arrays = {k: v[:4] for k, v in _d4rl_arrays(with_next=False).items()}  # ends terminated
+    td = load_d4rl_hdf5(_write_hdf5(tmp_path / "d.hdf5", arrays))
+    assert td.batch_size == (4,) and td["next", "terminated"][:, 0].tolist() == [0, 0, 0, 1]
+    assert torch.equal(td["next", "observation"][3], td["observation"][3])
 
 
 # ---------------------------------------------------------------------------------------------

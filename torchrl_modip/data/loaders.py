@@ -344,10 +344,14 @@ def load_d4rl_hdf5(path: str | os.PathLike) -> TensorDict:
     ``timeouts [N]`` and optionally ``next_observations [N, D]``. Episodes end at
     ``terminals | timeouts`` (ids count episodes from 0); the file's last row also ends one.
 
-    Without ``next_observations``, the next observation of row i is row i+1 of the same
-    episode, so the last row of every episode (which has no successor in the file) is dropped
-    and the row before it becomes a truncated end. This loses terminal transitions: for
-    terminations to survive, provide ``next_observations`` (D4RL's ``-v2`` files do).
+    Without ``next_observations`` (D4RL ``-v0`` files, many user-made files), the next
+    observation of row i is row i+1. A terminal row is kept (as D4RL's own
+    ``qlearning_dataset`` keeps it) so that the critic sees terminations; its next observation,
+    the next episode's first one in the file, is replaced by the row's own observation, a
+    harmless filler: every TD target masks the bootstrap by ``1 - terminated``, so it never
+    enters a target. A row that ends its episode by time-out (or ends the file) without
+    terminating has no successor and is dropped; the row before it becomes the episode's
+    truncated end.
     """
     source = str(path)
     names = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -360,13 +364,15 @@ def load_d4rl_hdf5(path: str | os.PathLike) -> TensorDict:
     ends = terminals | fields["timeouts"].astype(bool)
     ends[-1] = True
     episode = np.concatenate([[0], np.cumsum(ends[:-1])])
+    cut = ends & ~terminals  # ends by time-out or by the end of the file
     if "next_observations" in fields:
         rows, next_obs = slice(None), fields["next_observations"]
-        terminated, truncated = terminals, ends & ~terminals
+        terminated, truncated = terminals, cut
     else:
-        rows = np.flatnonzero(~ends)
-        next_obs = obs[rows + 1]
-        terminated, truncated = np.zeros(len(rows), bool), ends[rows + 1]
+        rows = np.flatnonzero(~cut)
+        terminated = terminals[rows]
+        successor = np.where(terminated, rows, rows + 1)  # a terminal row: its own (filler)
+        next_obs, truncated = obs[successor], cut[successor]
     return _to_ted(
         source,
         observation=obs[rows],
