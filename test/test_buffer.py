@@ -162,7 +162,8 @@ def test_offline_slices_never_cross_episodes():
     assert_within_episodes(single.sample(0))
 
 
-def test_online_interleaved_envs_wrap_around_and_exact_chunks():
+@pytest.mark.parametrize("sampler", ["episode", "transition"])
+def test_online_interleaved_envs_wrap_around_and_exact_chunks(sampler):
     n_envs, length, chunk_len = 3, 240, 4
     streams = env_streams(n_envs, length, seed=0)
     reference = []
@@ -172,7 +173,9 @@ def test_online_interleaved_envs_wrap_around_and_exact_chunks():
         reference.append(add_action_chunks(flat, chunk_len)["action_chunk"])
     reference = torch.stack(reference)  # [n_envs, length, chunk_len, A]
     # 20 steps per env: the storage wraps around many times, episodes last up to 39 steps.
-    buffer = make_buffer(online_capacity=62, beta0=1.0, beta_final=1.0, chunk_len=chunk_len)
+    buffer = make_buffer(
+        online_capacity=62, beta0=1.0, beta_final=1.0, chunk_len=chunk_len, sampler=sampler
+    )
     offline_len = len(buffer.offline_buffer)
     rng = torch.Generator().manual_seed(0)
     cut = 0
@@ -259,13 +262,14 @@ def test_sampling_is_reproducible_under_a_seed():
     assert not all(bool((a == b).all()) for a, b in zip(first, other))
 
 
-def test_state_dict_round_trip_continues_identically():
+@pytest.mark.parametrize("sampler", ["episode", "transition"])
+def test_state_dict_round_trip_continues_identically(sampler):
     """A buffer restored from state_dict holds the same online data and held-back steps and
     draws the same minibatches as the original (what resuming a training run relies on)."""
-    original = make_buffer(chunk_len=3, beta_steps=10, seed=5)
+    original = make_buffer(chunk_len=3, beta_steps=10, seed=5, sampler=sampler)
     original.extend(env_streams(2, 60, seed=1))
     state = original.state_dict()
-    restored = make_buffer(chunk_len=3, beta_steps=10, seed=99)
+    restored = make_buffer(chunk_len=3, beta_steps=10, seed=99, sampler=sampler)
     restored.load_state_dict(state)
     assert len(restored) == len(original)
     for buffer in (original, restored):
@@ -273,6 +277,31 @@ def test_state_dict_round_trip_continues_identically():
     assert len(restored) == len(original)
     for step in (0, 5, 10):
         assert (original.sample(step) == restored.sample(step)).all()
+
+
+@pytest.mark.parametrize("sampler", ["episode", "transition"])
+def test_sampler_slice_start_frequencies(sampler):
+    """One long and four short episodes in each part. "transition": the long episode starts
+    slices in proportion to its valid starts (197 of 225, 0.876); "episode": as often as each
+    short one (0.2). 5000 slices per part: the tolerance is over 6 standard deviations, and the
+    two samplers differ by 0.68 on the long episode."""
+    lengths = [200, 10, 10, 10, 10]
+    valid = torch.tensor(lengths) - 3  # slice_len 4
+    expected = valid / valid.sum() if sampler == "transition" else torch.full((5,), 0.2)
+    offline = episodes(lengths)
+    buffer = make_buffer(
+        offline, batch_size=500, beta0=0.5, beta_final=0.5, sampler=sampler, seed=0
+    )
+    buffer.extend(episodes(lengths, first_id=100, origin=1.0))
+    batches = [buffer.sample(0) for _ in range(20)]
+    for batch in batches:
+        assert batch.batch_size == (500, 4) and int(batch["is_online"][:, 0].sum()) == 250
+        assert_within_episodes(batch)
+    first = torch.cat(batches)[:, 0]
+    for is_online in (False, True):
+        episode = first["episode"][first["is_online"][:, 0] == is_online] - 100 * is_online
+        frequency = torch.bincount(episode, minlength=5) / len(episode)
+        torch.testing.assert_close(frequency, expected, atol=0.03, rtol=0)
 
 
 def test_memmap_storage(tmp_path):
@@ -297,6 +326,8 @@ def test_errors():
         make_buffer(episodes([10]).exclude("episode"))
     with pytest.raises(ValueError, match="no episode of at least"):
         make_buffer(episodes([2, 3]))
+    with pytest.raises(ValueError, match="'episode' or 'transition'.*'uniform'"):
+        make_buffer(sampler="uniform")
     buffer = make_buffer(chunk_len=2)
     buffer.extend(env_streams(2, 10, seed=0))
     with pytest.raises(ValueError, match="envs"):

@@ -1,8 +1,9 @@
 """Offline/online replay mixing with a time-varying online fraction (paper App. C, RLPD-style).
 
 Two TorchRL replay buffers, each a ``ReplayBuffer`` over a lazy (RAM) or memory-mapped TensorDict
-storage sampled by a ``SliceSampler`` keyed on ``"episode"``: one holds the offline dataset, the
-other grows with the collectors' batches. (Not ``TensorDictReplayBuffer``: it writes an ``"index"``
+storage sampled by a ``SliceSampler`` keyed on ``"episode"`` (or its transition-uniform variant,
+``TransitionSliceSampler``): one holds the offline dataset, the other grows with the collectors'
+batches. (Not ``TensorDictReplayBuffer``: it writes an ``"index"``
 entry into every extended batch, which fails for a one-step write into a two-dimensional storage
 in torchrl 0.14.1, and we use neither that entry nor priorities.) Every minibatch takes exactly
 ``round(beta(t) * batch_size)`` sequences from the online part, because TorchRL's
@@ -57,6 +58,43 @@ _REQUIRED_KEYS = ("observation", "action", "episode")
 _COLLECTOR_TRAJ_KEY = ("collector", "traj_ids")
 
 
+class TransitionSliceSampler(SliceSampler):
+    """A ``SliceSampler`` drawing every valid slice start with the same probability.
+
+    Why: ``SliceSampler`` picks a stored episode run uniformly, then a start within it
+    (TD-MPC2's sampling), so a step of a short episode starts slices more often than a step of
+    a long one; RLPD samples transitions uniformly. Here a run is picked with probability
+    proportional to its number of valid starts (``length - slice_len + 1``), then, as in
+    ``SliceSampler``, a start uniformly within it: each valid start has probability
+    ``1 / (total valid starts)``. Run boundaries (episode cuts, wrap-around, the write cursor,
+    two-dimensional storages) and index assembly stay TorchRL's; only the run choice of
+    torchrl 0.14.1's ``_sample_slices`` is replaced, for ``strict_length=True`` without span.
+    """
+
+    def _sample_slices(
+        self, lengths, start_idx, stop_idx, seq_length, num_slices, storage_length, *, storage
+    ):
+        # One uniform draw over all valid starts, mapped to the run holding it.
+        cum_starts = (lengths - seq_length + 1).clamp_min(0).cumsum(0)
+        picks = torch.randint(
+            int(cum_starts[-1]), (num_slices,), device=lengths.device, generator=self._rng
+        )
+        traj_idx = torch.searchsorted(cum_starts, picks, right=True)
+        return self._get_index(
+            lengths=lengths,
+            start_idx=start_idx,
+            stop_idx=stop_idx,
+            seq_length=seq_length,
+            num_slices=num_slices,
+            storage_length=storage_length,
+            traj_idx=traj_idx,
+            storage=storage,
+        )
+
+
+_SAMPLERS = {"episode": SliceSampler, "transition": TransitionSliceSampler}
+
+
 def _check_offline(offline: TensorDictBase) -> tuple[NestedKey, ...]:
     """Validates the offline layout; returns the per-step entries both parts will store."""
     if offline.batch_dims != 1 or offline.batch_size[0] == 0:
@@ -92,13 +130,15 @@ class OfflineOnlineBuffer:
         scratch_dir: folder for the memory-mapped files.
         seed: seeds a dedicated ``torch.Generator`` shared by both samplers, making ``sample``
             reproducible; ``None`` uses torch's global generator.
+        sampler: how each part draws its sequences. ``"episode"`` (TD-MPC2, TorchRL's
+            ``SliceSampler``): a stored episode run of at least ``slice_len`` steps uniformly,
+            then a start uniformly within it, so steps of short episodes are drawn more often.
+            ``"transition"`` (RLPD, :class:`TransitionSliceSampler`): every valid start equally
+            likely, whatever the length of its episode.
 
     Sampled TensorDicts hold the stored TED entries exactly as stored (the sampler writes no
     truncation marks) plus ``"is_online"`` (bool ``[batch_size, slice_len, 1]``). Rows are
-    ordered offline first, then online. Within each part, ``SliceSampler`` draws every sequence
-    by picking a stored episode run of at least ``slice_len`` steps uniformly, then a start
-    uniformly within it (as TD-MPC2 does), so steps of short episodes are drawn more often than
-    under uniform transition sampling.
+    ordered offline first, then online; ``sampler`` decides how each part picks them.
     """
 
     def __init__(
@@ -115,7 +155,10 @@ class OfflineOnlineBuffer:
         storage: str = "lazy",
         scratch_dir: str | None = None,
         seed: int | None = None,
+        sampler: str = "episode",
     ):
+        if sampler not in _SAMPLERS:
+            raise ValueError(f"sampler must be 'episode' or 'transition', got {sampler!r}.")
         if storage not in ("lazy", "memmap"):
             raise ValueError(f"storage must be 'lazy' or 'memmap', got {storage!r}.")
         if not (0.0 <= beta0 <= 1.0 and 0.0 <= beta_final <= 1.0):
@@ -135,6 +178,7 @@ class OfflineOnlineBuffer:
         self.chunk_len = chunk_len
         self.storage = storage
         self.scratch_dir = scratch_dir
+        self.sampler = sampler
         self._generator = None if seed is None else torch.Generator().manual_seed(seed)
         # Held-back steps per env stream, so that online chunks are complete when written.
         self._lag = 0 if chunk_len is None else chunk_len - 1
@@ -171,7 +215,7 @@ class OfflineOnlineBuffer:
         else:
             scratch = None if self.scratch_dir is None else os.path.join(self.scratch_dir, name)
             storage = LazyMemmapStorage(max_size, scratch_dir=scratch, ndim=ndim)
-        sampler = SliceSampler(
+        sampler = _SAMPLERS[self.sampler](
             slice_len=self.slice_len,
             traj_key="episode",
             cache_values=True,  # boundaries are recomputed only after a write
