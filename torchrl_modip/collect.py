@@ -1,7 +1,8 @@
 """Record a local Minari dataset from one of the project's tasks.
 
     python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> episodes=<n> \\
-        [policy=random|<checkpoint>] [seed=0] [root=<minari root>] [overwrite=false] [device=cpu]
+        [policy=random|<checkpoint>|sac:<checkpoint>] [action_noise=0] [seed=0] \\
+        [root=<minari root>] [overwrite=false] [device=cpu]
 
 Why: without network there is no D4RL download, so the project makes its own data. Episodes are
 recorded by Minari's ``DataCollector`` around the task's gymnasium env (``envs.make_gym_env``,
@@ -18,6 +19,13 @@ Behaviour policies (``policy=``):
   (MODIP's planner), called under ``torch.no_grad()`` on a TensorDict holding the flat
   ``"observation"`` that ``make_env`` would give; keys it writes besides ``"action"`` (the
   planner's warm-start plan) are carried to the next step of the episode.
+- ``sac:<checkpoint path>``: a SAC behaviour policy of ``python -m torchrl_modip.behaviour``
+  (``last.pt`` or a ``return_<t>.pt`` snapshot), acting deterministically (``tanh(loc)``, the
+  policy its evaluation scored), through the same path as a MODIP checkpoint.
+
+``action_noise=<std>`` adds Gaussian noise of that standard deviation to every action, clipped to
+[-1, 1] (numpy generator seeded with ``[seed, 1]``): D4RL-style data from a deterministic policy
+with some spread of actions and states.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import minari
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
 from torchrl_modip.cli import parse_key_values
@@ -42,30 +51,49 @@ from torchrl_modip.runtime import keep_freed_memory
 
 USAGE = (
     "usage: python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> "
-    "episodes=<n> [policy=random|<checkpoint>] [seed=0] [root=<minari root>] "
-    "[overwrite=false] [device=cpu]"
+    "episodes=<n> [policy=random|<checkpoint>|sac:<checkpoint>] [action_noise=0] [seed=0] "
+    "[root=<minari root>] [overwrite=false] [device=cpu]"
 )
 
 Policy = Callable[[object], np.ndarray]  # raw gymnasium observation -> action
 
 
+def _load_sac_policy(path: str, device: str) -> Callable:
+    from torchrl_modip.behaviour import load_sac_policy  # entry point: imports point downward
+
+    actor = load_sac_policy(path).to(device)
+
+    def deterministic(td):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return actor(td)
+
+    return deterministic
+
+
 def make_behaviour_policy(
     policy: str, env: gym.Env, *, seed: int = 0, device: str = "cpu"
 ) -> tuple[Policy, Callable[[], None]]:
-    """``"random"`` or a checkpoint path -> (act(observation) -> action, start_episode())."""
+    """``"random"``, a checkpoint path or ``"sac:<path>"`` -> (act(observation) -> action,
+    start_episode())."""
     if policy == "random":
         rng, shape = np.random.default_rng(seed), env.action_space.shape
         return (lambda obs: rng.uniform(-1.0, 1.0, shape).astype(np.float32)), (lambda: None)
-    if not Path(policy).is_file():
-        raise FileNotFoundError(f"policy={policy!r} is neither 'random' nor a checkpoint file")
-    try:
-        from torchrl_modip.training import load_policy  # entry point: imports point downward
-    except ImportError as err:
-        raise ImportError(
-            f"policy=<checkpoint> needs torchrl_modip.training.load_policy ({err}); "
-            "use policy=random"
-        ) from err
-    actor = load_policy(policy, device)
+    path = policy.removeprefix("sac:")
+    if not Path(path).is_file():
+        raise FileNotFoundError(
+            f"policy={policy!r} is neither 'random' nor a checkpoint file (or sac:<file>)"
+        )
+    if path != policy:
+        actor = _load_sac_policy(path, device)
+    else:
+        try:
+            from torchrl_modip.training import load_policy  # entry point: imports point downward
+        except ImportError as err:
+            raise ImportError(
+                f"policy=<checkpoint> needs torchrl_modip.training.load_policy ({err}); "
+                "use policy=random"
+            ) from err
+        actor = load_policy(policy, device)
     state = TensorDict(device=device)  # what the actor carries between steps of an episode
 
     def act(obs) -> np.ndarray:
@@ -84,6 +112,19 @@ def make_behaviour_policy(
     return act, start_episode
 
 
+def with_action_noise(act: Policy, std: float, seed: int) -> Policy:
+    """``act`` plus N(0, std^2) noise per action dimension, clipped to [-1, 1]."""
+    if std == 0:
+        return act
+    rng = np.random.default_rng([seed, 1])  # not the random policy's stream
+
+    def noisy(obs) -> np.ndarray:
+        action = act(obs)
+        return np.clip(action + rng.normal(0.0, std, action.shape), -1.0, 1.0).astype(np.float32)
+
+    return noisy
+
+
 def _check_action_space(space: gym.Space, task: str) -> None:
     if not (
         isinstance(space, gym.spaces.Box) and np.all(space.low == -1) and np.all(space.high == 1)
@@ -97,6 +138,7 @@ def collect(
     episodes: int,
     *,
     policy: str = "random",
+    action_noise: float = 0.0,
     seed: int = 0,
     root: str | Path | None = None,
     overwrite: bool = False,
@@ -105,7 +147,8 @@ def collect(
     """Record ``episodes`` episodes of ``task`` into the Minari dataset ``dataset_id``.
 
     Returns the dataset's directory. Raises DatasetError for a malformed id or (without
-    ``overwrite``) one that already exists, ValueError for an unknown task or ``episodes < 1``.
+    ``overwrite``) one that already exists, ValueError for an unknown task, ``episodes < 1`` or
+    ``action_noise < 0``.
     """
     if parse_minari_id(dataset_id)[0] is None:
         raise DatasetError(
@@ -115,6 +158,8 @@ def collect(
         )
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if action_noise < 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     with minari_root(root):
         path = minari.storage.get_dataset_path(dataset_id)
         if path.exists():
@@ -128,6 +173,7 @@ def collect(
         env = make_gym_env(task)
         _check_action_space(env.action_space, task)
         act, start_episode = make_behaviour_policy(policy, env, seed=seed, device=device)
+        act = with_action_noise(act, action_noise, seed)
         collector = minari.DataCollector(env)
         steps = 0
         try:
@@ -142,10 +188,12 @@ def collect(
                 warnings.simplefilter("ignore")  # Minari nags about optional metadata
                 collector.create_dataset(
                     dataset_id=dataset_id,
-                    algorithm_name=f"torchrl_modip.collect policy={policy}",
+                    algorithm_name=f"torchrl_modip.collect policy={policy} "
+                    f"action_noise={action_noise}",
                     author="torchrl_modip",
                     code_permalink="torchrl_modip/collect.py",
-                    description=f"{episodes} episodes of {task}, policy {policy}, seed {seed}",
+                    description=f"{episodes} episodes of {task}, policy {policy}, "
+                    f"action noise std {action_noise}, seed {seed}",
                 )
         finally:
             collector.close()
@@ -164,6 +212,7 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "dataset_id": str,
     "episodes": int,
     "policy": str,
+    "action_noise": float,
     "seed": int,
     "root": str,
     "overwrite": _bool,

@@ -1,0 +1,403 @@
+"""Train a SAC behaviour policy, keeping a snapshot each time it first reaches a return level.
+
+    python -m torchrl_modip.behaviour task=<dense task> run_dir=<dir> [total_steps=1000000]
+        [seed=0] [thresholds=[1000,1500,...]] [eval_every=10000] [eval_episodes=10]
+        [warmup=10000] [hidden=[256,256]] [batch_size=256] [resume=false] [threads=1]
+
+Why: D4RL's MuJoCo datasets are defined by one online agent seen at several moments: ``medium``
+is a policy at about a third of the expert's return, ``medium-replay`` that agent's replay buffer
+up to the medium snapshot, ``expert`` the fully trained policy. Without network the project makes
+them itself: this trains SAC (``torchrl_modip.baselines.SACAgent``: a TorchRL ``Collector`` on
+``envs.make_env(task)``, uniform random actions for the first ``warmup`` steps, then one update
+per env step on ``batch_size`` transitions drawn uniformly from every step so far), and
+``python -m torchrl_modip.collect policy=sac:<run_dir>/return_<t>.pt`` records a dataset with a
+snapshot.
+
+Every ``eval_every`` env steps (and at the last step) the deterministic policy (``tanh(loc)``)
+plays ``eval_episodes`` episodes with reset seeds ``seed + 10000 + i``, always the same ones, and
+``run_dir`` receives:
+
+- ``log.csv``: one row per evaluation (``LOG_FIELDS``): env steps, updates, wall time, env steps
+  per second since the previous row, evaluation return mean/min/max, the mean return of the
+  training episodes that ended since the previous row, and the mean SAC losses, alpha and
+  entropy over the updates since the previous row.
+- ``return_<t>.pt`` for each threshold ``t`` the first time the evaluation's mean return is at
+  least ``t``: the agent (no optimizers, no buffer), the evaluation, and ``replay_count``, the
+  number of transitions collected until then. The buffer holds every step in order (its
+  capacity is ``total_steps``), so that agent's replay buffer up to this snapshot, D4RL's
+  medium-replay, is ``replay[:replay_count]`` of any later ``last.pt`` (``replay_transitions``):
+  the buffer is stored once, not per threshold.
+- ``last.pt``, written after the threshold files: the agent with its optimizers, the replay
+  buffer (``"replay"``, in write order), counters, the thresholds crossed and the RNG states.
+
+All files are written atomically (``training.checkpoint.save_checkpoint``). ``resume=true``
+continues from ``last.pt`` (a fresh start when there is none) with the checkpoint's task, seed
+and SAC settings, up to ``total_steps`` (which may be larger than before), and cuts ``log.csv``
+back to the checkpoint's rows, so no env step is taken or logged twice. An interrupted env
+episode is not resumed (a MuJoCo state is not checkpointed): its last stored transition is marked
+truncated and collection starts a new episode, reset with seed ``seed + env_steps``.
+"""
+
+from __future__ import annotations
+
+import csv
+import random
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.collectors import Collector
+from torchrl.modules import ProbabilisticActor
+from tqdm import tqdm
+
+from torchrl_modip.baselines import TRANSITION_KEYS, SACAgent, SACConfig, make_replay_buffer
+from torchrl_modip.cli import parse_key_values
+from torchrl_modip.envs import make_env, task_info
+from torchrl_modip.training.checkpoint import (
+    load_checkpoint,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from torchrl_modip.training.evaluation import EvalResult, evaluate
+
+USAGE = (
+    "usage: python -m torchrl_modip.behaviour task=<dense task> run_dir=<dir> "
+    "[total_steps=1000000] [seed=0] [thresholds=[1000,1500]] [eval_every=10000] "
+    "[eval_episodes=10] [warmup=10000] [hidden=[256,256]] [batch_size=256] [resume=false] "
+    "[threads=1]"
+)
+FRAMES_PER_BATCH = 10  # env steps per collector batch, then as many updates (UTD 1)
+EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training ones
+LOG_FIELDS = (
+    "env_steps",
+    "updates",
+    "wall_time_s",
+    "steps_per_s",
+    "eval_return_mean",
+    "eval_return_min",
+    "eval_return_max",
+    "train_return_mean",
+    "loss_actor",
+    "loss_qvalue",
+    "loss_alpha",
+    "alpha",
+    "entropy",
+)
+
+
+@dataclass
+class Counters:
+    """What a checkpoint restores besides networks, optimizers, buffer and RNG."""
+
+    env_steps: int = 0
+    updates: int = 0
+    wall_time_s: float = 0.0
+    crossed: list[float] = field(default_factory=list)
+
+
+def threshold_path(run_dir: str | Path, threshold: float) -> Path:
+    """Where the snapshot for ``threshold`` goes: ``return_1500.pt``, ``return_-1e+09.pt``."""
+    return Path(run_dir) / f"return_{threshold:g}.pt"
+
+
+def load_sac_policy(path: str | Path) -> ProbabilisticActor:
+    """The acting SAC actor of a ``last.pt`` or ``return_<t>.pt`` (eval mode, CPU)."""
+    state = load_checkpoint(path)
+    if "agent" not in state or "loss" not in state["agent"]:
+        raise ValueError(f"{path} is not a checkpoint of python -m torchrl_modip.behaviour")
+    return SACAgent.from_state_dict(state["agent"]).actor.eval()
+
+
+def replay_transitions(last: str | Path, snapshot: str | Path | None = None) -> TensorDictBase:
+    """The replay buffer of ``last`` (a ``last.pt``), in collection order, cut to the transitions
+    collected until ``snapshot`` (a ``return_<t>.pt`` of the same run) when given."""
+    replay = load_checkpoint(last)["replay"]
+    if snapshot is None:
+        return replay
+    count = load_checkpoint(snapshot)["replay_count"]
+    if count > len(replay):
+        raise ValueError(f"{snapshot} saw {count} transitions, {last} holds only {len(replay)}")
+    return replay[:count]
+
+
+def _read_log(path: Path, env_steps: int) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return [row for row in csv.DictReader(f) if int(row["env_steps"]) <= env_steps]
+
+
+def _write_log(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def _append_log(path: Path, row: dict) -> None:
+    if not path.is_file():
+        _write_log(path, [])
+    with open(path, "a", newline="") as f:
+        csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow(row)
+
+
+def _seed_everything(seed: int) -> None:
+    torch.manual_seed(seed)
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+class _Interval:
+    """Losses and training-episode returns accumulated between two log rows."""
+
+    def __init__(self):
+        self.losses: TensorDictBase | None = None
+        self.updates = 0
+        self.returns: list[float] = []
+        self.episode_return = 0.0
+
+    def add_update(self, losses: TensorDictBase) -> None:
+        self.losses = losses if self.losses is None else self.losses + losses
+        self.updates += 1
+
+    def add_steps(self, batch: TensorDictBase) -> None:
+        rewards = batch["next", "reward"].reshape(-1).tolist()
+        for reward, done in zip(rewards, batch["next", "done"].reshape(-1).tolist()):
+            self.episode_return += reward
+            if done:
+                self.returns.append(self.episode_return)
+                self.episode_return = 0.0
+
+    def row(self) -> dict:
+        """The losses and training-return part of a log row; starts the next interval."""
+        means = {} if self.losses is None else (self.losses / self.updates).to_dict()
+        row = {k: float(v) for k, v in means.items()}
+        row["train_return_mean"] = float(np.mean(self.returns)) if self.returns else ""
+        self.losses, self.updates, self.returns = None, 0, []
+        return row
+
+
+def train_behaviour(
+    task: str,
+    run_dir: str | Path,
+    *,
+    total_steps: int = 1_000_000,
+    seed: int = 0,
+    thresholds: Sequence[float] = (),
+    eval_every: int = 10_000,
+    eval_episodes: int = 10,
+    warmup: int = 10_000,
+    sac: SACConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> EvalResult | None:
+    """Train SAC on ``task`` up to ``total_steps`` env steps (see the module docstring), with
+    ``sac`` (default ``SACConfig()``; a resumed run keeps its checkpoint's).
+
+    Returns the last evaluation (``None`` when a resumed run had nothing left to do). Raises
+    ValueError for a sparse or unknown task, step counts that are not multiples of
+    ``FRAMES_PER_BATCH``, or an existing ``last.pt`` without ``resume=True``.
+    """
+    info = task_info(task)
+    if info.sparse:
+        raise ValueError(f"task {task} is sparse; behaviour policies are trained on dense tasks")
+    for name, value in (("total_steps", total_steps), ("eval_every", eval_every)):
+        if value < 1 or value % FRAMES_PER_BATCH:
+            raise ValueError(f"{name} must be a positive multiple of {FRAMES_PER_BATCH}")
+    run_dir = Path(run_dir)
+    last, log = run_dir / "last.pt", run_dir / "log.csv"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state = None
+    if last.is_file():
+        if not resume:
+            raise ValueError(f"{last} exists: pass resume=true to continue it, or another run_dir")
+        state = load_checkpoint(last)
+        if state["task"] != task:
+            raise ValueError(f"{last} is a run of task {state['task']}, not {task}")
+        seed, agent = state["seed"], SACAgent.from_state_dict(state["agent"])
+        counters = Counters(**state["counters"])
+        _write_log(log, _read_log(log, counters.env_steps))
+    else:
+        _seed_everything(seed)
+        probe = make_env(task)
+        obs_dim = probe.observation_spec["observation"].shape[-1]
+        agent = SACAgent(obs_dim, probe.action_spec.shape[-1], sac or SACConfig())
+        probe.close()
+        counters = Counters()
+    if counters.env_steps >= total_steps:
+        return None
+
+    buffer = make_replay_buffer(total_steps, agent.config.batch_size)
+    if state is not None and len(state["replay"]):
+        replay = state["replay"]
+        done = replay["next", "done"]
+        if not done[-1].item():  # the interrupted episode ends here
+            replay["next", "truncated"][-1] = True
+            done[-1] = True
+        buffer.extend(replay)
+    env = make_env(task, seed=seed + counters.env_steps)
+    eval_env = make_env(task)
+    if state is not None:
+        set_rng_state(state["rng"])
+    remaining_warmup = warmup - counters.env_steps
+    collector = Collector(
+        env,
+        agent.actor,
+        frames_per_batch=FRAMES_PER_BATCH,
+        total_frames=total_steps - counters.env_steps,
+        init_random_frames=remaining_warmup if remaining_warmup > 0 else None,
+        auto_register_policy_transforms=False,  # an MLP policy needs no env transform
+    )
+    interval, result = _Interval(), None
+    start = time.perf_counter()
+    last_row = (counters.env_steps, counters.wall_time_s)
+    bar = tqdm(total=total_steps, initial=counters.env_steps, disable=not progress, desc=task)
+    try:
+        for batch in collector:
+            batch = batch.reshape(-1).select(*TRANSITION_KEYS)
+            buffer.extend(batch)
+            interval.add_steps(batch)
+            counters.env_steps += batch.numel()
+            bar.update(batch.numel())
+            if counters.env_steps >= warmup:
+                for _ in range(batch.numel()):
+                    interval.add_update(agent.update(buffer.sample()))
+                    counters.updates += 1
+            if counters.env_steps % eval_every and counters.env_steps < total_steps:
+                continue
+            result = evaluate(
+                agent.actor,
+                eval_env,
+                eval_episodes,
+                sparse=False,
+                max_steps=info.max_episode_steps,
+                seed=seed + EVAL_SEED_OFFSET,
+            )
+            counters.wall_time_s = last_row[1] + time.perf_counter() - start
+            start, steps_per_s = time.perf_counter(), 0.0
+            if counters.wall_time_s > last_row[1]:
+                steps_per_s = (counters.env_steps - last_row[0]) / (
+                    counters.wall_time_s - last_row[1]
+                )
+            last_row = (counters.env_steps, counters.wall_time_s)
+            _append_log(
+                log,
+                {
+                    "env_steps": counters.env_steps,
+                    "updates": counters.updates,
+                    "wall_time_s": round(counters.wall_time_s, 1),
+                    "steps_per_s": round(steps_per_s, 2),
+                    "eval_return_mean": result.return_mean,
+                    "eval_return_min": min(result.returns),
+                    "eval_return_max": max(result.returns),
+                    **interval.row(),
+                },
+            )
+            _save(run_dir, task, seed, agent, counters, thresholds, result, buffer)
+            bar.set_postfix(eval=f"{result.return_mean:.0f}")
+    finally:
+        bar.close()
+        collector.shutdown()
+        eval_env.close()
+    return result
+
+
+def _save(run_dir, task, seed, agent, counters, thresholds, result, buffer) -> None:
+    """Threshold snapshots first, then ``last.pt``: a crash in between re-crosses on resume."""
+    summary = result.summary()
+    for threshold in thresholds:
+        if threshold not in counters.crossed and result.return_mean >= threshold:
+            snapshot = {
+                "task": task,
+                "seed": seed,
+                "agent": agent.state_dict(optimizers=False),
+                "counters": asdict(counters),
+                "replay_count": len(buffer),
+                "eval": summary,
+            }
+            save_checkpoint(snapshot, threshold_path(run_dir, threshold))
+            counters.crossed.append(threshold)
+    state = {
+        "task": task,
+        "seed": seed,
+        "agent": agent.state_dict(),
+        "counters": asdict(counters),
+        "rng": rng_state(),
+        # A clone: a slice of the storage would pickle its whole preallocated capacity.
+        "replay": buffer[: len(buffer)].select(*TRANSITION_KEYS).clone(),
+        "eval": summary,
+    }
+    save_checkpoint(state, run_dir / "last.pt")
+
+
+def _bool(value: str) -> bool:
+    if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+        raise ValueError(f"expected true or false, got {value!r}")
+    return value.lower() in ("true", "1", "yes")
+
+
+def _list(item: Callable[[str], object]) -> Callable[[str], list]:
+    def parse(value: str) -> list:
+        body = value.strip()
+        if not (body.startswith("[") and body.endswith("]")):
+            raise ValueError(f"expected a list like [1,2], got {value!r}")
+        return [item(x) for x in body[1:-1].split(",") if x.strip()]
+
+    return parse
+
+
+_ARGS: dict[str, Callable[[str], object]] = {
+    "task": str,
+    "run_dir": str,
+    "total_steps": int,
+    "seed": int,
+    "thresholds": _list(float),
+    "eval_every": int,
+    "eval_episodes": int,
+    "warmup": int,
+    "hidden": _list(int),
+    "batch_size": int,
+    "resume": _bool,
+    "threads": int,
+}
+
+
+def parse_args(argv: Sequence[str]) -> dict[str, object]:
+    """``key=value`` arguments -> ``train_behaviour`` keyword arguments (``hidden`` and
+    ``batch_size`` go into ``sac``); ValueError names the bad one."""
+    kwargs = parse_key_values(argv, _ARGS, ("task", "run_dir"))
+    sac = {k: kwargs.pop(k) for k in ("hidden", "batch_size") if k in kwargs}
+    if "hidden" in sac:
+        sac["hidden"] = tuple(sac["hidden"])
+    kwargs["sac"] = SACConfig(**sac)
+    return kwargs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """CLI: exit 0 when done, 2 with one ``behaviour: error: ...`` line on a usage error."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(arg in ("-h", "--help", "help") for arg in argv):
+        print(f"{USAGE}\n\n{__doc__}")
+        return 0
+    try:
+        kwargs = parse_args(argv)
+        torch.set_num_threads(kwargs.pop("threads", 1))
+        result = train_behaviour(**kwargs)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"behaviour: error: {err} (see --help)", file=sys.stderr)
+        return 2
+    if result is None:
+        print(f"behaviour: {kwargs['run_dir']} has reached total_steps already")
+    else:
+        print(f"behaviour: last evaluation return {result.return_mean:.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
