@@ -14,7 +14,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip import behaviour
 from torchrl_modip.baselines import SACAgent, SACConfig
-from torchrl_modip.collect import collect
+from torchrl_modip.collect import collect, collect_replay
+from torchrl_modip.collect import main as collect_main
 from torchrl_modip.data.loaders import check_dataset_matches_env, load_minari
 from torchrl_modip.envs import make_env
 from torchrl_modip.training.checkpoint import load_checkpoint, save_checkpoint
@@ -155,3 +156,22 @@ def test_collect_records_the_sac_policy(run_dir, tmp_path):
         else:
             assert 0.1 < gap.mean() < 0.3  # N(0, 0.3) noise, clipped: E|noise| ~ 0.24 at most
     env.close()
+
+
+def test_replay_up_to_a_snapshot_is_a_minari_dataset(run_dir, tmp_path):
+    """D4RL's medium-replay: the transitions the agent collected until its snapshot."""
+    last, snapshot = run_dir / "last.pt", behaviour.threshold_path(run_dir, -1e9)
+    collect_replay("hopper", "test/hopper/replay-v0", last, upto=snapshot, root=tmp_path)
+    td = load_minari("test/hopper/replay-v0", root=tmp_path)
+    env = make_env("hopper")
+    check_dataset_matches_env(td, env)
+    env.close()
+    replay = load_checkpoint(last)["replay"][:100]
+    assert len(td) == 100 and torch.equal(td["observation"], replay["observation"])
+    assert torch.equal(td["next", "observation"], replay["next", "observation"])
+    assert torch.equal(td["next", "reward"], replay["next", "reward"])
+    assert torch.equal(td["next", "terminated"], replay["next", "terminated"])
+    assert td["next", "done"][-1].item()  # the cut at the snapshot ends the last episode
+    assert td["episode"].unique().numel() == int(replay["next", "done"][:99].sum()) + 1
+    argv = ["task=hopper", "dataset_id=test/hopper/r-v1", f"replay={last}", f"root={tmp_path}"]
+    assert collect_main(argv + ["episodes=3"]) == 2  # replay= records no new episodes

@@ -3,6 +3,8 @@
     python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> episodes=<n> \\
         [policy=random|<checkpoint>|sac:<checkpoint>] [action_noise=0] [seed=0] \\
         [root=<minari root>] [overwrite=false] [device=cpu]
+    python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> \\
+        replay=<run_dir>/last.pt [upto=<run_dir>/return_<t>.pt] [root=...] [overwrite=false]
 
 Why: without network there is no D4RL download, so the project makes its own data. Episodes are
 recorded by Minari's ``DataCollector`` around the task's gymnasium env (``envs.make_gym_env``,
@@ -23,6 +25,10 @@ Behaviour policies (``policy=``):
   (``last.pt`` or a ``return_<t>.pt`` snapshot), acting deterministically (``tanh(loc)``, the
   policy its evaluation scored), through the same path as a MODIP checkpoint.
 
+``replay=<run_dir>/last.pt [upto=<run_dir>/return_<t>.pt]`` records no episodes: it stores the
+replay buffer of a ``behaviour`` run, up to the transitions collected until snapshot ``upto``
+(D4RL's ``medium-replay``), as a Minari dataset (``collect_replay``).
+
 ``action_noise=<std>`` adds Gaussian noise of that standard deviation to every action, clipped to
 [-1, 1] (numpy generator seeded with ``[seed, 1]``): D4RL-style data from a deterministic policy
 with some spread of actions and states.
@@ -39,7 +45,8 @@ import gymnasium as gym
 import minari
 import numpy as np
 import torch
-from tensordict import TensorDict
+from minari.data_collector import EpisodeBuffer
+from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
@@ -52,7 +59,9 @@ from torchrl_modip.runtime import keep_freed_memory
 USAGE = (
     "usage: python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> "
     "episodes=<n> [policy=random|<checkpoint>|sac:<checkpoint>] [action_noise=0] [seed=0] "
-    "[root=<minari root>] [overwrite=false] [device=cpu]"
+    "[root=<minari root>] [overwrite=false] [device=cpu]\n"
+    "       python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> "
+    "replay=<run_dir>/last.pt [upto=<run_dir>/return_<t>.pt] [root=...] [overwrite=false]"
 )
 
 Policy = Callable[[object], np.ndarray]  # raw gymnasium observation -> action
@@ -132,6 +141,30 @@ def _check_action_space(space: gym.Space, task: str) -> None:
         raise ValueError(f"task {task}: the gymnasium action space {space} is not [-1, 1]")
 
 
+def _check_dataset_id(dataset_id: str) -> None:
+    if parse_minari_id(dataset_id)[0] is None:
+        raise DatasetError(
+            repr(dataset_id),
+            "has no namespace",
+            fix="Use namespace/name-vN, e.g. local/hopper/random-v0.",
+        )
+
+
+def _free_dataset_path(dataset_id: str, overwrite: bool) -> Path:
+    """The dataset's directory in the current Minari root, after deleting an old one when
+    ``overwrite`` (else an existing one is a DatasetError)."""
+    path = minari.storage.get_dataset_path(dataset_id)
+    if path.exists():
+        if not overwrite:
+            raise DatasetError(
+                f"Minari dataset '{dataset_id}' ({path})",
+                "already exists",
+                fix="Pick another name or version, or pass overwrite=true to replace it.",
+            )
+        minari.delete_dataset(dataset_id)
+    return path
+
+
 def collect(
     task: str,
     dataset_id: str,
@@ -150,26 +183,13 @@ def collect(
     ``overwrite``) one that already exists, ValueError for an unknown task, ``episodes < 1`` or
     ``action_noise < 0``.
     """
-    if parse_minari_id(dataset_id)[0] is None:
-        raise DatasetError(
-            repr(dataset_id),
-            "has no namespace",
-            fix="Use namespace/name-vN, e.g. local/hopper/random-v0.",
-        )
+    _check_dataset_id(dataset_id)
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     with minari_root(root):
-        path = minari.storage.get_dataset_path(dataset_id)
-        if path.exists():
-            if not overwrite:
-                raise DatasetError(
-                    f"Minari dataset '{dataset_id}' ({path})",
-                    "already exists",
-                    fix="Pick another name or version, or pass overwrite=true to replace it.",
-                )
-            minari.delete_dataset(dataset_id)
+        path = _free_dataset_path(dataset_id, overwrite)
         env = make_gym_env(task)
         _check_action_space(env.action_space, task)
         act, start_episode = make_behaviour_policy(policy, env, seed=seed, device=device)
@@ -201,6 +221,81 @@ def collect(
     return path
 
 
+def replay_episodes(transitions: TensorDictBase, obs_dtype: np.dtype) -> list[EpisodeBuffer]:
+    """TED transitions in collection order (one env) -> Minari episode buffers.
+
+    Episodes end where ``("next", "done")`` is set, and the last one where the transitions end.
+    An episode that ends without termination is marked truncated at its last step: a time limit,
+    an episode cut by a resumed run, or the cut at a snapshot's ``replay_count``.
+    """
+    done = transitions["next", "done"].reshape(-1)
+    ends = (done.nonzero().flatten() + 1).tolist()
+    if not ends or ends[-1] != len(transitions):
+        ends.append(len(transitions))
+    episodes, start = [], 0
+    for i, end in enumerate(ends):
+        ep = transitions[start:end]
+        terminations = ep["next", "terminated"].reshape(-1).numpy().copy()
+        truncations = ep["next", "truncated"].reshape(-1).numpy().copy()
+        truncations[-1] = not terminations[-1]
+        last_obs = ep["next", "observation"][-1:]
+        episodes.append(
+            EpisodeBuffer(
+                id=i,
+                observations=torch.cat([ep["observation"], last_obs]).numpy().astype(obs_dtype),
+                actions=ep["action"].numpy().copy(),
+                rewards=ep["next", "reward"].reshape(-1).numpy().astype(np.float64),
+                terminations=terminations,
+                truncations=truncations,
+            )
+        )
+        start = end
+    return episodes
+
+
+def collect_replay(
+    task: str,
+    dataset_id: str,
+    replay: str | Path,
+    *,
+    upto: str | Path | None = None,
+    root: str | Path | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Record the replay buffer of a ``behaviour`` run (its ``last.pt``) as the Minari dataset
+    ``dataset_id``, cut to the transitions collected until the snapshot ``upto`` when given:
+    D4RL's medium-replay is ``upto=<run_dir>/return_<medium>.pt``. Nothing is re-run: these are
+    the transitions the agent collected (random warm-up and exploration noise included)."""
+    from torchrl_modip.behaviour import replay_transitions  # entry point: imports point downward
+
+    _check_dataset_id(dataset_id)
+    transitions = replay_transitions(replay, upto)
+    env = make_gym_env(task)
+    if transitions["observation"].shape[-1:] != env.observation_space.shape:
+        raise ValueError(
+            f"{replay} holds {transitions['observation'].shape[-1]}-dim observations, "
+            f"task {task} has {env.observation_space.shape}"
+        )
+    episodes = replay_episodes(transitions, env.observation_space.dtype)
+    with minari_root(root):
+        path = _free_dataset_path(dataset_id, overwrite)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # Minari nags about optional metadata
+            minari.create_dataset_from_buffers(
+                dataset_id=dataset_id,
+                buffer=episodes,
+                env=env,
+                algorithm_name=f"torchrl_modip.behaviour SAC replay buffer (upto={upto})",
+                author="torchrl_modip",
+                code_permalink="torchrl_modip/collect.py",
+                description=f"replay buffer of {replay} up to {upto or 'its end'}: "
+                f"{len(episodes)} episodes, {len(transitions)} steps of {task}",
+            )
+    env.close()
+    print(f"wrote {len(episodes)} episodes ({len(transitions)} steps) of {task} to {path}")
+    return path
+
+
 def _bool(value: str) -> bool:
     if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
         raise ValueError(f"expected true or false, got {value!r}")
@@ -217,13 +312,25 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "root": str,
     "overwrite": _bool,
     "device": str,
+    "replay": str,
+    "upto": str,
 }
 _REQUIRED = ("task", "dataset_id", "episodes")
+_REPLAY_ARGS = ("task", "dataset_id", "replay", "upto", "root", "overwrite")
 
 
 def parse_args(argv: Sequence[str]) -> dict[str, object]:
     """``key=value`` arguments -> keyword arguments; ValueError names the bad one."""
-    return parse_key_values(argv, _ARGS, _REQUIRED)
+    if not any(arg.startswith("replay=") for arg in argv):
+        kwargs = parse_key_values(argv, _ARGS, _REQUIRED)
+        if "upto" in kwargs:
+            raise ValueError("upto= goes with replay=<last.pt>")
+        return kwargs
+    kwargs = parse_key_values(argv, _ARGS, ("task", "dataset_id"))
+    extra = [key for key in kwargs if key not in _REPLAY_ARGS]
+    if extra:
+        raise ValueError(f"replay= records stored transitions; drop {', '.join(extra)}")
+    return kwargs
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -234,7 +341,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     keep_freed_memory()  # the planner's buffers are not page-faulted on every plan
     try:
-        collect(**parse_args(argv))
+        kwargs = parse_args(argv)
+        if "replay" in kwargs:
+            collect_replay(**kwargs)
+        else:
+            collect(**kwargs)
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"collect: error: {err} (see --help)", file=sys.stderr)
         return 2
