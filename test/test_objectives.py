@@ -90,29 +90,49 @@ def _grads_by_group(loss_module, loss: torch.Tensor) -> dict[str, list[float]]:
 # ---------------------------------------------------------------- AFU value-advantage function
 
 
+# v, a, q, y -> Z (the same for every reading: Upsilon equals V in value)
+CASES = [
+    (2.0, -0.5, 1.0, 1.0, 0.25),  # x = v - y = 1 >= 0, v + a = 1.5: (x + a)^2
+    (2.0, -1.5, 1.0, 1.0, 0.25),  # x = 1 >= 0, v + a = 0.5: (x + a)^2
+    (0.0, 0.5, 0.2, 1.0, 1.25),  # x = -1 < 0, v + a = 0.5: x^2 + a^2
+    (0.0, -0.5, 0.2, 1.0, 1.25),  # x = -1 < 0, v + a = -0.5: x^2 + a^2
+]
+
+
 @pytest.mark.parametrize(
-    # v, a, q, y -> Z, dZ/dv, dZ/da  (rho = 0.8, by hand from Eqs. (12)-(14))
-    "v, a, q, y, z, dv, da",
+    # dZ/dv per case, by hand from Eqs. (12)-(14) with rho = 0.8, under two readings:
+    # defaults (AFU's code): I = 1[v + a < y], gradient on v scaled by rho = 0.8 where I = 1;
+    # literal Eq. (13)-(14): I = 1[v + a < q], gradient on v scaled by 1 - rho = 0.2 where I = 1.
+    "reading, dvs",
     [
-        # x = v - y = 1 >= 0; v + a = 1.5 >= q: I = 0 -> (x + a)^2, full gradient on v
-        (2.0, -0.5, 1.0, 1.0, 0.25, 1.0, 1.0),
-        # x = 1 >= 0; v + a = 0.5 < q: I = 1 -> same value, gradient on v scaled by 1 - rho
-        (2.0, -1.5, 1.0, 1.0, 0.25, -0.2, -1.0),
-        # x = -1 < 0; v + a = 0.5 >= q: I = 0 -> x^2 + a^2
-        (0.0, 0.5, 0.2, 1.0, 1.25, -2.0, 1.0),
-        # x = -1 < 0; v + a = -0.5 < q: I = 1 -> x^2 + a^2, gradient on v scaled by 1 - rho
-        (0.0, -0.5, 0.2, 1.0, 1.25, -0.4, -1.0),
+        ({}, [1.0, -0.8, -1.6, -1.6]),  # I = 0, 1, 1, 1
+        ({"rho_means": "reduced", "indicator_vs": "q"}, [1.0, -0.2, -2.0, -0.4]),  # I = 0,1,0,1
+        ({"rho_means": "kept", "indicator_vs": "q"}, [1.0, -0.8, -2.0, -1.6]),
+        ({"rho_means": "reduced", "indicator_vs": "target"}, [1.0, -0.2, -0.4, -0.4]),
     ],
 )
-def test_value_advantage_loss_by_hand(v, a, q, y, z, dv, da):
+@pytest.mark.parametrize("case", range(len(CASES)))
+def test_value_advantage_loss_by_hand(reading, dvs, case):
+    v, a, q, y, z = CASES[case]
     v, a = torch.tensor(v, requires_grad=True), torch.tensor(a, requires_grad=True)
     q, y = torch.tensor(q, requires_grad=True), torch.tensor(y, requires_grad=True)
-    out = value_advantage_loss(v, a, q, y, rho=0.8)
+    out = value_advantage_loss(v, a, q, y, rho=0.8, **reading)
     out.backward()
     torch.testing.assert_close(out, torch.tensor(z))
-    torch.testing.assert_close(v.grad, torch.tensor(dv))
-    torch.testing.assert_close(a.grad, torch.tensor(da))
+    torch.testing.assert_close(v.grad, torch.tensor(dvs[case]))
+    x = CASES[case][0] - CASES[case][3]
+    torch.testing.assert_close(
+        a.grad, torch.tensor(2 * (x + CASES[case][1]) if x >= 0 else 2 * CASES[case][1])
+    )
     assert q.grad is None and y.grad is None  # Q and the TD target are constants
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"rho": 1.5}, {"rho_means": "kept_fraction"}, {"indicator_vs": "value"}]
+)
+def test_value_advantage_reading_must_be_known(kwargs):
+    with pytest.raises(ValueError, match="rho_means in"):
+        MODIPLoss(*_models(), **kwargs)
 
 
 # ---------------------------------------------------------------- MODIPLoss
@@ -234,13 +254,19 @@ def test_modip_losses_by_hand_single_step():
     torch.testing.assert_close(out["td_target"], y.mean())
 
 
-def test_modip_sparse_reward_is_bce_on_success():
-    world_model, critic = _models(sparse=True)
+def test_modip_sparse_reward_is_bce_on_scaled_reward():
+    """Sparse rewards in [0, reward_max] (kitchen: subtasks solved): BCE on r / reward_max."""
+    world_model = _perturb_(
+        LatentWorldModel(
+            OBS, ACT, latent_dim=LATENT, enc_dim=MLP, mlp_dim=MLP, sparse_reward=True, reward_max=3
+        )
+    )
+    critic = _perturb_(Critic(LATENT, ACT, mlp_dim=MLP))
     td = _slice(horizon=1)
-    td["next", "reward"] = (torch.rand(B, 1, 1) > 0.5).float() * 3.0  # any positive = success
+    td["next", "reward"] = torch.randint(0, 4, (B, 1, 1)).float()
     out = MODIPLoss(world_model, critic)(td)
     logits = world_model.reward_logits(world_model.encode(td["observation"]), td["action"])
-    bce = nn.functional.binary_cross_entropy_with_logits(logits, (td["next", "reward"] > 0).float())
+    bce = nn.functional.binary_cross_entropy_with_logits(logits, td["next", "reward"] / 3)
     torch.testing.assert_close(out["loss_reward"], 0.5 * bce)
 
 
@@ -367,6 +393,7 @@ def _bc_batch(batch: int = 8, chunk: int = 2) -> TensorDict:
     return TensorDict(
         {
             "latent": torch.randn(batch, LATENT),
+            "bc_latent": torch.randn(batch, LATENT),  # the frozen BC encoder's latent
             "action_chunk": torch.rand(batch, chunk, ACT) * 2 - 1,
         },
         [batch],
@@ -432,7 +459,8 @@ def test_bc_regulariser_samples_frozen_policy_and_scales():
     td = _bc_batch()
     torch.manual_seed(0)
     full = loss(td)["loss_diffusion_reg"]
-    assert len(sampled) == 1 and torch.equal(sampled[0], td["latent"])  # a_reg at the same conds
+    # a_reg is sampled at the frozen BC encoder's latents, not at the online encoder's
+    assert len(sampled) == 1 and torch.equal(sampled[0], td["bc_latent"])
     loss.reg_coef = 0.25  # annealed by the trainer
     torch.manual_seed(0)
     torch.testing.assert_close(loss(td)["loss_diffusion_reg"], 0.25 * full)
@@ -447,7 +475,8 @@ def test_bc_regulariser_must_be_a_copy():
 
 def test_bc_set_keys():
     actor = _actor("gaussian")
-    loss = DiffusionBCLoss(actor, cond_key="z", chunk_key="chunks")
+    loss = DiffusionBCLoss(actor)
+    loss.set_keys(cond="z", action_chunk="chunks")
     assert loss.in_keys == ["z", "chunks"]
     td = _bc_batch().rename_key_("latent", "z").rename_key_("action_chunk", "chunks")
     assert torch.isfinite(loss(td)["loss_diffusion"])
@@ -455,3 +484,104 @@ def test_bc_set_keys():
     assert loss.in_keys == ["latent", "chunks"]
     with pytest.raises(ValueError, match="not an accepted tensordict key"):
         loss.set_keys(observation="obs")
+
+
+def _bandit_value(steps: int = 1000, **reading) -> float:
+    """V learned on a one-state bandit: reward = action ~ U[-1, 1] (the behaviour), gamma = 0.5.
+
+    V* = max_a r / (1 - gamma) = 2; the behaviour policy's value is 0.
+    """
+    torch.manual_seed(0)
+    world_model = LatentWorldModel(2, 1, latent_dim=LATENT, enc_dim=16, mlp_dim=16)
+    critic = Critic(LATENT, 1, mlp_dim=64)
+    loss = MODIPLoss(world_model, critic, gamma=0.5, value_coef=1.0, **reading)
+    updater = SoftUpdate(loss, tau=0.05)
+    optim = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=1e-3)
+    obs, batch = torch.ones(256, 1, 2), 256
+    for _ in range(steps):
+        action = torch.rand(batch, 1, 1) * 2 - 1
+        td = TensorDict(
+            {
+                "observation": obs,
+                "action": action,
+                "next": {
+                    "observation": obs,
+                    "reward": action.clone(),
+                    "terminated": torch.zeros(batch, 1, 1, dtype=torch.bool),
+                },
+            },
+            [batch, 1],
+        )
+        optim.zero_grad()
+        MODIPLoss.total(loss(td)).backward()
+        optim.step()
+        updater.step()
+    with torch.no_grad():
+        return critic.value(world_model.encode(obs[:1, 0])).item()
+
+
+def test_value_advantage_reading_learns_optimal_value():
+    """With the default reading of rho (AFU's code), V ends within 12.5 % of V* = 2.
+
+    The literal reading of Eqs. (13)-(14) (``rho_means="reduced", indicator_vs="q"``) reaches
+    about 1.6 with the same budget (README, "Which reading of rho").
+    """
+    value = _bandit_value()
+    assert abs(value - 2.0) <= 0.125 * 2.0, value
+
+
+def test_sparse_reward_counts_subtasks_on_one_scale():
+    """Kitchen-like reward: the number of subtasks solved (0..4). The reward head, the TD target
+    and the planner's reward term (``world_model.reward``) all see it on the env's scale."""
+    torch.manual_seed(0)
+    solved = torch.arange(5)  # state i has i subtasks solved
+    world_model = LatentWorldModel(
+        5, 1, latent_dim=LATENT, enc_dim=MLP, mlp_dim=MLP, sparse_reward=True, reward_max=4
+    )
+    critic = Critic(LATENT, 1, mlp_dim=MLP)
+    loss = MODIPLoss(world_model, critic, gamma=0.5)
+    optim = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=3e-3)
+    for _ in range(300):
+        state = torch.randint(0, 5, (64, 1))
+        obs = nn.functional.one_hot(state, 5).float()
+        td = TensorDict(
+            {
+                "observation": obs,
+                "action": torch.zeros(64, 1, 1),
+                "next": {
+                    "observation": obs,
+                    "reward": solved[state].float().unsqueeze(-1),
+                    "terminated": torch.ones(64, 1, 1, dtype=torch.bool),
+                },
+            },
+            [64, 1],
+        )
+        out = loss(td)
+        optim.zero_grad()
+        MODIPLoss.total(out).backward()
+        optim.step()
+    # terminal steps: the TD target is the raw count, the same numbers the head regresses to
+    torch.testing.assert_close(out["td_target"], td["next", "reward"].mean())
+    with torch.no_grad():
+        z = world_model.encode(nn.functional.one_hot(solved, 5).float())
+        predicted = world_model.reward(z, torch.zeros(5, 1)).squeeze(-1)
+        _, fused = world_model.next_and_reward(z, torch.zeros(5, 1))
+    torch.testing.assert_close(predicted, solved.float(), atol=0.3, rtol=0)
+    torch.testing.assert_close(fused.squeeze(-1), predicted)
+
+
+def test_missing_keys_name_the_key_and_set_keys():
+    """With mismatched keys each loss names the missing key and how to point it elsewhere
+    (e.g. an actor reading "observation" where the loss reads "latent")."""
+    bc = DiffusionBCLoss(_actor("gaussian"), reg_actor=_actor("gaussian"))
+    with pytest.raises(KeyError, match=r"'latent'.*set_keys\(cond=<key>\)"):
+        bc(_bc_batch().rename_key_("latent", "observation"))
+    with pytest.raises(KeyError, match=r"'bc_latent'.*set_keys\(reg_cond=<key>\)"):
+        bc(_bc_batch().exclude("bc_latent"))
+    model = MODIPLoss(*_models())
+    with pytest.raises(KeyError, match=r"\('next', 'terminated'\).*set_keys\(terminated=<key>\)"):
+        model(_slice().exclude(("next", "terminated")))
+    model.set_keys(terminated="term")
+    td = _slice()
+    td["next", "term"] = td["next", "terminated"]
+    assert torch.isfinite(MODIPLoss.total(model(td)))

@@ -11,8 +11,11 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
+from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.training import (
     ConfigError,
     LinearSchedule,
@@ -193,7 +196,7 @@ def test_smoke_end_to_end_hopper(minari_root, tmp_path):
     _check_run(trainer.run_dir, results, 40)
     ckpt = load_checkpoint(trainer.run_dir / "checkpoints" / "last.pt")
     assert ckpt["state"]["stage"] == "done" and ckpt["buffer"]["online"] is not None
-    assert {"world_model", "critic", "actor", "bc_actor"} <= set(ckpt["agent"])
+    assert {"world_model", "critic", "actor", "bc_actor", "bc_encoder"} <= set(ckpt["agent"])
     assert any(k.startswith("target_") for k in ckpt["model_loss"])
     # The checkpoint acts again as a TorchRL policy (what collect policy=<checkpoint> uses).
     for mode in ("planner", "policy", "bc"):
@@ -201,6 +204,39 @@ def test_smoke_end_to_end_hopper(minari_root, tmp_path):
         env = make_task_env(cfg.task, seed=1)
         rollout = env.rollout(5, policy)
         assert rollout["action"].abs().max() <= 1.0
+
+
+def test_bc_policy_is_frozen_whole(minari_root, tmp_path):
+    """Online updates move the encoder, not the BC policy: its actions on fixed observations are
+    the same bit for bit as when it was frozen, and ``evaluate mode=bc`` on the final checkpoint
+    replays the step-0 BC evaluation of results.json episode for episode."""
+    cfg = hopper_cfg(minari_root, tmp_path, "eval.episodes=2")
+    trainer = MODIPTrainer(cfg)
+    agent, obs = trainer.agent, torch.randn(7, trainer.agent.obs_dim)
+    frozen, freeze = {}, agent.freeze_bc
+
+    def freeze_and_record():
+        freeze()
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            frozen["actions"] = agent.policy(bc=True)(TensorDict(observation=obs))["action_chunk"]
+        frozen["encoder"] = [p.detach().clone() for p in agent.world_model.encoder.parameters()]
+
+    agent.freeze_bc = freeze_and_record
+    results = trainer.train()
+    encoder = list(agent.world_model.encoder.parameters())
+    assert any(not torch.equal(p, q) for p, q in zip(encoder, frozen["encoder"]))
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        actions = agent.policy(bc=True)(TensorDict(observation=obs))["action_chunk"]
+    assert torch.equal(actions, frozen["actions"])
+
+    replay = evaluate_run(
+        str(trainer.run_dir / "checkpoints" / "last.pt"),
+        mode="bc",
+        seed=cfg.seed + 10_000,
+        episodes=2,
+    )
+    assert replay["returns"] == results["bc"]["returns"]
+    assert replay["lengths"] == results["bc"]["lengths"]
 
 
 def test_sparse_task_kitchen(tmp_path):
@@ -292,3 +328,28 @@ def test_multi_env_collection(minari_root, tmp_path):
     cfg = hopper_cfg(minari_root, tmp_path, "online.num_envs=2")
     results = MODIPTrainer(cfg).train()
     assert results["env_steps"] == 40 and results["updates"] == 20
+
+
+def _untagged_values(text: str) -> list[str]:
+    """Numeric entries of config.yaml's sections with no source tag on their line or section."""
+    tags = ("[D]", "[C]", "[TD-MPC2]", "[IDQL]", "[AFU]", "[ours]")
+    section_tagged, untagged = False, []
+    for line in text.splitlines():
+        if not line.startswith(" "):  # a section (or a top-level run setting)
+            section_tagged = any(tag in line for tag in tags)
+            continue
+        key, _, rest = line.strip().partition(":")
+        try:
+            float(rest.split("#")[0])
+        except ValueError:
+            continue
+        if not section_tagged and not any(tag in line for tag in tags):
+            untagged.append(key)
+    return untagged
+
+
+def test_every_numeric_default_names_its_source():
+    """config.yaml marks where each numeric value comes from (App. D, the paper's text, TD-MPC2,
+    IDQL, AFU or our choice), once, on its line or on its section's line."""
+    assert _untagged_values((CONFIG_DIR / "config.yaml").read_text()) == []
+    assert "denoising_steps" in _untagged_values("policy:\n  denoising_steps: 5\n")

@@ -78,6 +78,13 @@ class TaskInfo:
     obs_layout: tuple[tuple[str, int], ...]
     subtasks: tuple[str, ...] = ()
 
+    @property
+    def reward_max(self) -> float:
+        """Largest per-step reward of a sparse task: the number of kitchen subtasks (the reward
+        counts the solved ones), 1 for a success flag. The world model's sparse reward head
+        predicts on this scale."""
+        return float(len(self.subtasks) or 1)
+
 
 # Pieces of FrankaKitchen-v1's 59-dim observation (gymnasium-robotics KitchenEnv._get_obs):
 # robot joint positions and velocities (7 arm + 2 fingers), then the kitchen objects' qpos

@@ -19,7 +19,13 @@ class LatentWorldModel(TensorDictModuleBase):
     output); dynamics and reward are ``[z, a]`` → 512 → 512 → (latent | 1) with LayerNorm + Mish,
     the dynamics ending in SimNorm. The table's "number of channels 32" concerns pixel encoders
     and is not used (state observations only). The reward head's last layer is zero-initialised
-    as in TD-MPC2 (dense: predicts 0; sparse: success probability 0.5 at start).
+    as in TD-MPC2 (dense: predicts 0; sparse: half of ``reward_max`` at start).
+
+    Sparse rewards (``sparse_reward=True``) lie in ``[0, reward_max]``: a success flag
+    (``reward_max = 1``, robosuite) or a count of solved subtasks (kitchen: the number of
+    target subtasks). The head's output is a logit of ``r / reward_max``, and :meth:`reward`
+    returns ``reward_max * sigmoid(logit)``, on the env's scale, so the planner adds predicted
+    rewards to a terminal V trained on the same rewards.
 
     As a TensorDict module, ``forward`` reads ``"observation"`` and writes ``"latent"`` (so it
     composes in a ``TensorDictSequential``, e.g. in front of a latent-conditioned actor).
@@ -39,12 +45,15 @@ class LatentWorldModel(TensorDictModuleBase):
         enc_dim: int = 256,
         mlp_dim: int = 512,
         simnorm_dim: int = 5,
+        reward_max: float = 1.0,
     ):
         super().__init__()
         if latent_dim % simnorm_dim:
             raise ValueError(f"latent_dim={latent_dim} is not a multiple of {simnorm_dim=}")
         self.obs_dim, self.action_dim, self.latent_dim = obs_dim, action_dim, latent_dim
-        self.sparse_reward = sparse_reward
+        if reward_max <= 0:
+            raise ValueError(f"reward_max must be positive, got {reward_max}")
+        self.sparse_reward, self.reward_max = sparse_reward, float(reward_max)
         self.in_keys, self.out_keys = ["observation"], ["latent"]
         za = latent_dim + action_dim
         self.encoder = mlp(obs_dim, [enc_dim], latent_dim, act=nn.ELU, out_act=SimNorm(simnorm_dim))
@@ -61,20 +70,21 @@ class LatentWorldModel(TensorDictModuleBase):
         return self.dynamics(torch.cat([z, a], dim=-1))
 
     def reward_logits(self, z: Tensor, a: Tensor) -> Tensor:
-        """Raw reward-head output ``[..., 1]`` (a logit for sparse tasks; the BCE of Eq. (8))."""
+        """Raw reward-head output ``[..., 1]`` (sparse tasks: the logit of ``r / reward_max``)."""
         return self.reward_head(torch.cat([z, a], dim=-1))
 
-    def _to_reward(self, out: Tensor) -> Tensor:
-        return out.sigmoid() if self.sparse_reward else out
+    def to_reward(self, out: Tensor) -> Tensor:
+        """Reward-head output -> reward on the env's scale (the planner's fused path uses it)."""
+        return self.reward_max * out.sigmoid() if self.sparse_reward else out
 
     def reward(self, z: Tensor, a: Tensor) -> Tensor:
-        """Predicted reward ``[..., 1]``: regression (dense) or success probability (sparse)."""
-        return self._to_reward(self.reward_logits(z, a))
+        """Predicted reward ``[..., 1]``: regression (dense) or ``reward_max * P`` (sparse)."""
+        return self.to_reward(self.reward_logits(z, a))
 
     def next_and_reward(self, z: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
         """``(next(z, a), reward(z, a))`` sharing one ``[z, a]`` concatenation (for planners)."""
         za = torch.cat([z, a], dim=-1)
-        return self.dynamics(za), self._to_reward(self.reward_head(za))
+        return self.dynamics(za), self.to_reward(self.reward_head(za))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.encode(tensordict.get(self.in_keys[0])))

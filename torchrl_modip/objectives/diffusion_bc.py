@@ -17,6 +17,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_modip.modules import get_chunk_policy
+from torchrl_modip.objectives.keys import read_key
 
 
 class DiffusionBCLoss(LossModule):
@@ -33,14 +34,20 @@ class DiffusionBCLoss(LossModule):
             and only sampled, without gradient (chunk policies sample in eval mode, so without
             dropout). It must not share parameters with ``actor``.
         reg_coef: ``lambda(t)``; a plain attribute, so the trainer can anneal it (App. C).
-        cond_key: key of the condition; in MODIP the latent ``z = h(s)``, written by the world
-            model. The condition is detached: this loss never trains the encoder.
-        chunk_key: key of the target chunks ``[B, H_pi, A]`` (one episode, padded at its end by
-            repeating the last action; see ``torchrl_modip.data.add_action_chunks``).
 
-    Input: a TensorDict of batch ``[B]`` with ``cond_key`` and ``chunk_key``; not modified.
-    Output: ``loss_diffusion`` and, with a ``reg_actor``, ``loss_diffusion_reg`` (already
-    multiplied by ``reg_coef``); their sum is Eq. (5).
+    Keys (``loss.set_keys(...)``, TorchRL's convention):
+
+    * ``cond`` (default ``"latent"``): the trained policy's condition; in MODIP ``z = h(s)`` of
+      the online encoder. Detached: this loss never trains the encoder.
+    * ``reg_cond`` (default ``"bc_latent"``; read only with a ``reg_actor``): the frozen BC
+      policy's condition, ``z_BC = h_BC(s)`` from the encoder frozen with it. The BC policy is
+      frozen whole, so its targets ``a_reg`` do not drift as the online encoder trains.
+    * ``action_chunk`` (default ``"action_chunk"``): target chunks ``[B, H_pi, A]`` (one episode,
+      padded at its end by repeating the last action; see ``torchrl_modip.data.add_action_chunks``).
+
+    Input: a TensorDict of batch ``[B]`` with these keys; not modified. A missing key raises a
+    ``KeyError`` that names it. Output: ``loss_diffusion`` and, with a ``reg_actor``,
+    ``loss_diffusion_reg`` (already multiplied by ``reg_coef``); their sum is Eq. (5).
     """
 
     @dataclass
@@ -48,11 +55,13 @@ class DiffusionBCLoss(LossModule):
         """Configurable input keys.
 
         Attributes:
-            cond: condition of the policy. Defaults to ``"latent"``.
+            cond: condition of the trained policy. Defaults to ``"latent"``.
+            reg_cond: condition of the frozen BC policy. Defaults to ``"bc_latent"``.
             action_chunk: target action chunks. Defaults to ``"action_chunk"``.
         """
 
         cond: NestedKey = "latent"
+        reg_cond: NestedKey = "bc_latent"
         action_chunk: NestedKey = "action_chunk"
 
     tensor_keys: _AcceptedKeys
@@ -68,8 +77,6 @@ class DiffusionBCLoss(LossModule):
         *,
         reg_actor: nn.Module | None = None,
         reg_coef: float = 1.0,
-        cond_key: NestedKey = "latent",
-        chunk_key: NestedKey = "action_chunk",
     ) -> None:
         super().__init__()
         self.convert_to_functional(actor, "actor")
@@ -86,10 +93,12 @@ class DiffusionBCLoss(LossModule):
             reg_actor = get_chunk_policy(reg_actor).requires_grad_(False)
         self.reg_policy = reg_actor
         self.reg_coef = reg_coef
-        self.set_keys(cond=cond_key, action_chunk=chunk_key)
+        self._set_in_keys()
 
     def _set_in_keys(self) -> None:
-        self._in_keys = [self.tensor_keys.cond, self.tensor_keys.action_chunk]
+        keys = self.tensor_keys
+        reg = [] if self.reg_policy is None else [keys.reg_cond]
+        self._in_keys = [keys.cond, *reg, keys.action_chunk]
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -104,15 +113,16 @@ class DiffusionBCLoss(LossModule):
         return ["loss_diffusion"] + ([] if self.reg_policy is None else ["loss_diffusion_reg"])
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        cond = tensordict.get(self.tensor_keys.cond).detach()
-        chunk = tensordict.get(self.tensor_keys.action_chunk)
+        cond = read_key(self, tensordict, "cond").detach()
+        chunk = read_key(self, tensordict, "action_chunk")
         out = {}
         with self.actor_params.to_module(self.actor, preserve_module_state=False):
             # L_DP(a_data): the policy's own loss (Eq. (4) for the DP) on the replay's chunks
             out["loss_diffusion"] = self.chunk_policy.bc_loss(cond, chunk)
             if self.reg_policy is not None:
                 with torch.no_grad():
-                    reg_chunk = self.reg_policy.sample_chunks(cond, 1)[:, 0]
+                    reg_cond = read_key(self, tensordict, "reg_cond")
+                    reg_chunk = self.reg_policy.sample_chunks(reg_cond, 1)[:, 0]
                 # Eq. (5): + lambda(t) L_DP(a_reg), a_reg sampled from the frozen BC policy
                 out["loss_diffusion_reg"] = self.reg_coef * self.chunk_policy.bc_loss(
                     cond, reg_chunk

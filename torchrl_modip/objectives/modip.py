@@ -21,26 +21,57 @@ from torch import Tensor, nn
 from torchrl.objectives import LossModule
 
 from torchrl_modip.modules import get_chunk_policy
+from torchrl_modip.objectives.keys import read_key
+
+RHO_MEANS = ("kept", "reduced")
+INDICATOR_VS = ("target", "q")
+
+
+def _check_reading(rho: float, rho_means: str, indicator_vs: str) -> None:
+    if not 0.0 <= rho <= 1.0 or rho_means not in RHO_MEANS or indicator_vs not in INDICATOR_VS:
+        raise ValueError(
+            f"need 0 <= rho <= 1, rho_means in {RHO_MEANS} and indicator_vs in {INDICATOR_VS}; "
+            f"got rho={rho}, rho_means={rho_means!r}, indicator_vs={indicator_vs!r}"
+        )
 
 
 def value_advantage_loss(
-    value: Tensor, advantage: Tensor, q: Tensor, target: Tensor, rho: float
+    value: Tensor,
+    advantage: Tensor,
+    q: Tensor,
+    target: Tensor,
+    rho: float,
+    *,
+    rho_means: str = "kept",
+    indicator_vs: str = "target",
 ) -> Tensor:
     """Elementwise AFU value–advantage loss ``Z(Upsilon - y, A)`` (App. B, Eqs. (11)–(14)).
 
     Works on any matching shapes, e.g. both heads stacked on a leading dim. ``q`` and ``target``
-    are treated as constants (the indicator is not differentiable anyway; ``target`` is the TD
-    target). ``Upsilon`` equals ``V`` in value; only its gradient differs: where the indicator
-    ``I = 1[V + A < Q]`` is on, the gradient reaching ``V`` is scaled by ``1 - rho``.
+    are constants (the indicator is not differentiable; ``target`` is the TD target).
+    ``Upsilon`` equals ``V`` in value; only its gradient differs where the indicator is on.
 
-    Convention: this is the paper's Eq. (13), with ``rho`` the *reduction*. AFU's public code
-    names the gradient *scale* ``g = 1 - rho`` and uses the TD target ``y`` instead of ``Q`` in
-    its indicator; the paper (and this function) uses ``Q``. The paper's ``rho = 0.8`` is AFU's
-    ``rho``, i.e. the value gradient is multiplied by 0.2 when the indicator is on.
+    Two readings of App. D's "gradient reduction varrho = 0.8" exist, and both are offered:
+
+    * ``rho_means``: ``"kept"`` (default) reads ``rho`` as AFU's code does (its ``AFU`` class's
+      ``gradient_reduction`` argument, default 0.8, is the fraction of V's gradient *kept* where
+      the indicator is on; its trainer passes ``1 - rho`` with AFU's ``rho = 0.2``), i.e.
+      Eq. (13) with ``varrho = 1 - rho``. ``"reduced"`` applies Eq. (13) literally with
+      ``varrho = rho`` (only 20 % of the gradient kept at ``rho = 0.8``).
+    * ``indicator_vs``: ``"target"`` (default) is AFU's code, ``I = 1[V + A < y]``; ``"q"`` is
+      the paper's Eq. (14), ``I = 1[V + A < Q_omega]``.
+
+    The defaults are the reading that learns the optimal value: on a one-state bandit (reward
+    = action in [-1, 1], gamma = 0.5, V* = 2, behaviour value 0) they bring V within a few percent
+    of V*, while the literal reading (``"reduced"``, ``"q"``) stays far below it
+    (``test_value_advantage_reading_learns_optimal_value``; numbers in the README).
     """
+    _check_reading(rho, rho_means, indicator_vs)
+    reduction = 1.0 - rho if rho_means == "kept" else rho
     target = target.detach()
-    indicator = (value + advantage < q.detach()).to(value.dtype)  # Eq. (14)
-    upsilon = (1 - rho * indicator) * value + rho * indicator * value.detach()  # Eq. (13)
+    compare = target if indicator_vs == "target" else q.detach()
+    indicator = (value + advantage < compare).to(value.dtype)  # Eq. (14)
+    upsilon = (1 - reduction * indicator) * value + reduction * indicator * value.detach()  # (13)
     x = upsilon - target
     return torch.where(x >= 0, (x + advantage) ** 2, x**2 + advantage**2)  # Eqs. (11)-(12)
 
@@ -59,7 +90,9 @@ class MODIPLoss(LossModule):
         consistency_coef, reward_coef, value_coef: ``lambda_cons, lambda_rew, lambda_value`` of
             Eq. (3). Every ``loss_*`` entry of the output is already multiplied by its
             coefficient, so ``sum(loss_*)`` (:meth:`total`) is Eq. (3).
-        rho: AFU gradient reduction ``varrho`` of Eq. (13) (see :func:`value_advantage_loss`).
+        rho, rho_means, indicator_vs: App. D's "gradient reduction varrho" and which reading of
+            Eqs. (13)–(14) applies it (see :func:`value_advantage_loss`; the defaults follow
+            AFU's code: ``rho = 0.8`` of V's gradient is kept, the indicator compares with ``y``).
         policy_coupled: use the policy-coupled target of Table 4's ablation,
             ``y = r + gamma (1 - d) Qbar(zbar', a')`` with ``a'`` the first action of a chunk
             sampled from ``actor`` at ``zbar' = hbar(s')``.
@@ -78,8 +111,11 @@ class MODIPLoss(LossModule):
     * ``loss_consistency`` (Eq. (7)) -> encoder + dynamics. The rollout starts at
       ``z_0 = h(s_0)`` and its targets ``hbar(s_{t+1})`` use the EMA target encoder, no gradient.
     * ``loss_reward`` (Eq. (8)) -> encoder + dynamics + reward head, on the unrolled latents
-      ``zhat_t``: MSE for dense rewards, BCE-with-logits on ``1[r > 0]`` if
-      ``world_model.sparse_reward``.
+      ``zhat_t``: MSE for dense rewards; if ``world_model.sparse_reward``, BCE-with-logits on
+      ``r / r_max`` (``r_max = world_model.reward_max``: 1 for success flags, the number of
+      subtasks on kitchen), whose prediction ``world_model.reward = r_max * sigmoid`` is on the
+      env's scale. The TD target uses the same ``r`` and the planner the same ``reward``, so
+      rewards and the terminal V add on one scale.
     * ``loss_q`` (Eq. (10)) -> Q net + encoder. Following the paper's ``Q(h_eta(s), a)``, Q sees
       the *encoded* states ``h(s_t)`` of the slice, not the unrolled latents TD-MPC2 uses;
       the gradient reaches the online encoder, as in TD-MPC2.
@@ -147,6 +183,8 @@ class MODIPLoss(LossModule):
         reward_coef: float = 0.5,
         value_coef: float = 0.1,
         rho: float = 0.8,
+        rho_means: str = "kept",
+        indicator_vs: str = "target",
         policy_coupled: bool = False,
         actor: nn.Module | None = None,
     ) -> None:
@@ -164,6 +202,8 @@ class MODIPLoss(LossModule):
         self.reward_coef = reward_coef
         self.value_coef = value_coef
         self.rho = rho
+        self.rho_means, self.indicator_vs = rho_means, indicator_vs
+        _check_reading(rho, rho_means, indicator_vs)
         self.policy_coupled = policy_coupled
         # Queried, not trained: kept out of the module tree (see class docstring).
         self.__dict__["chunk_policy"] = None if actor is None else get_chunk_policy(actor)
@@ -211,17 +251,16 @@ class MODIPLoss(LossModule):
         return reward + self.gamma * (1 - terminated.to(reward.dtype)) * bootstrap
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        keys = self.tensor_keys
         if tensordict.ndim != 2:
             raise ValueError(
                 "MODIPLoss expects a [B, T] TensorDict of T consecutive steps, got batch_size "
                 f"{tuple(tensordict.batch_size)}."
             )
-        obs = tensordict.get(keys.observation)
-        action = tensordict.get(keys.action)
-        next_obs = tensordict.get(("next", keys.observation))
-        reward = tensordict.get(("next", keys.reward))
-        terminated = tensordict.get(("next", keys.terminated))
+        obs = read_key(self, tensordict, "observation")
+        action = read_key(self, tensordict, "action")
+        next_obs = read_key(self, tensordict, "observation", under="next")
+        reward = read_key(self, tensordict, "reward", under="next")
+        terminated = read_key(self, tensordict, "terminated", under="next")
         horizon = obs.shape[1]
 
         with (
@@ -241,7 +280,7 @@ class MODIPLoss(LossModule):
             if wm.sparse_reward:
                 reward_logits = wm.reward_logits(zhat[:, :-1], action)
                 reward_err = F.binary_cross_entropy_with_logits(
-                    reward_logits, (reward > 0).to(reward_logits.dtype), reduction="none"
+                    reward_logits, reward / wm.reward_max, reduction="none"
                 )
             else:
                 reward_err = (wm.reward(zhat[:, :-1], action) - reward) ** 2
@@ -261,7 +300,15 @@ class MODIPLoss(LossModule):
         # Eq. (10): Q regression to the TD target
         loss_q = (((q - target) ** 2).mean((0, 2)) * weights).sum()
         # Eq. (15): mean over the two heads of Eq. (11)
-        va = value_advantage_loss(value, advantage, q, target, self.rho)
+        va = value_advantage_loss(
+            value,
+            advantage,
+            q,
+            target,
+            self.rho,
+            rho_means=self.rho_means,
+            indicator_vs=self.indicator_vs,
+        )
         loss_value = (va.mean((0, 1, 3)) * weights).sum()
 
         return TensorDict(

@@ -249,9 +249,7 @@ class FusedLatentRollout:
         """One imagined step: both heads' first layer in one matmul, then the stacked heads."""
         pre = torch.mm(torch.cat([z, a], dim=-1), weights[0]) + weights[1]
         z, reward = self.model_heads.forward(pre, weights)
-        if self.world_model.sparse_reward:
-            reward = reward.sigmoid()
-        return z, reward.squeeze(-1).float()
+        return z, self.world_model.to_reward(reward).squeeze(-1).float()
 
     def _value(self, z: Tensor, weights: list[Tensor]) -> Tensor:
         pre = torch.mm(z.to(self.dtype), weights[0]) + weights[1]

@@ -11,10 +11,11 @@ import copy
 from pathlib import Path
 
 import torch
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.data import Bounded
 
+from torchrl_modip.envs import task_info
 from torchrl_modip.modules import (
     Critic,
     LatentWorldModel,
@@ -27,10 +28,15 @@ from torchrl_modip.training.config import PlannerConfig, TrainConfig
 
 
 class MODIPAgent(nn.Module):
-    """World model, critic, chunk-policy actor and (after pretraining) the frozen BC actor.
+    """World model, critic, chunk-policy actor and (after pretraining) the frozen BC policy.
 
     The actor reads ``"latent"``: in MODIP the policy is conditioned on ``z = h(s)`` (Eq. (4)),
-    so an acting policy is always ``world_model -> actor`` (:meth:`policy`).
+    so an acting policy is always ``encoder -> actor`` (:meth:`policy`).
+
+    The BC policy is frozen *whole* (:meth:`freeze_bc`): a copy of the actor and a copy of the
+    encoder taken at the same moment. The online encoder keeps training, and the cloned DP has
+    only ever seen the latents of the encoder it was cloned on; conditioning it on the moving
+    encoder would change the BC baseline and Eq. (5)'s regulariser targets as fine-tuning goes.
     """
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
@@ -43,6 +49,7 @@ class MODIPAgent(nn.Module):
             action_dim,
             latent_dim=m.latent_dim,
             sparse_reward=cfg.task.sparse,
+            reward_max=task_info(cfg.task.name).reward_max,
             enc_dim=m.enc_dim,
             mlp_dim=m.mlp_dim,
             simnorm_dim=m.simnorm_dim,
@@ -65,17 +72,39 @@ class MODIPAgent(nn.Module):
                 m.latent_dim, action_dim, chunk=p.chunk, in_key="latent", mlp_dim=p.mlp_dim
             )
         self.bc_actor: nn.Module | None = None
+        self.bc_encoder: nn.Module | None = None
 
     def freeze_bc(self) -> None:
-        """Keep a frozen copy of the actor as the BC policy (baseline and Eq. (5) regulariser)."""
+        """Freeze copies of the actor and the encoder as the BC policy (the baseline and the
+        Eq. (5) regulariser), both in eval mode with no gradient."""
         self.bc_actor = copy.deepcopy(self.actor).requires_grad_(False).eval()
+        self.bc_encoder = copy.deepcopy(self.world_model.encoder).requires_grad_(False).eval()
+
+    def bc_encode(self) -> TensorDictModule:
+        """``observation -> "bc_latent"``: the frozen BC encoder (the regulariser's condition)."""
+        return TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["bc_latent"])
 
     def policy(self, bc: bool = False) -> TensorDictModuleBase:
-        """``observation -> latent -> action``: the chunk policy alone (policy-only / BC)."""
-        actor = self.bc_actor if bc else self.actor
-        if actor is None:
+        """``observation -> latent -> action``: the chunk policy alone (policy-only), or with
+        ``bc=True`` the frozen BC policy through its own frozen encoder."""
+        if bc:
+            encoder = TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["latent"])
+            return TensorDictSequential(encoder, self._frozen("bc_actor"))
+        return TensorDictSequential(self.world_model, self.actor)
+
+    def train(self, mode: bool = True) -> MODIPAgent:
+        """Like ``nn.Module.train``, but the frozen BC policy stays in eval mode."""
+        super().train(mode)
+        for frozen in (self.bc_actor, self.bc_encoder):
+            if frozen is not None:
+                frozen.eval()
+        return self
+
+    def _frozen(self, name: str) -> nn.Module:
+        module = getattr(self, name)
+        if module is None:
             raise RuntimeError("no BC policy yet: call freeze_bc() after pretraining")
-        return TensorDictSequential(self.world_model, actor)
+        return module
 
     def planner(
         self, planner_cfg: PlannerConfig, *, exploration_std: float | None = None
@@ -114,6 +143,7 @@ class MODIPAgent(nn.Module):
         }
         if self.bc_actor is not None:
             state["bc_actor"] = self.bc_actor.state_dict()
+            state["bc_encoder"] = self.bc_encoder.state_dict()
         return state
 
     def load_agent_state(self, state: dict) -> None:
@@ -121,8 +151,14 @@ class MODIPAgent(nn.Module):
         self.critic.load_state_dict(state["critic"])
         self.actor.load_state_dict(state["actor"])
         if "bc_actor" in state:
+            if "bc_encoder" not in state:
+                raise ValueError(
+                    "checkpoint has a BC actor but no frozen BC encoder (written before the BC "
+                    "policy was frozen whole); retrain, or evaluate it in planner/policy mode"
+                )
             self.freeze_bc()
             self.bc_actor.load_state_dict(state["bc_actor"])
+            self.bc_encoder.load_state_dict(state["bc_encoder"])
 
 
 def load_agent(

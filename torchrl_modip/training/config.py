@@ -3,7 +3,8 @@
 Hydra lives only in the entry points: they compose ``configs/`` into a plain dict and call
 :meth:`TrainConfig.from_dict` once. Every library call after that reads these frozen dataclasses,
 so a typo or an out-of-range value is reported once, up front, as one line naming the key.
-Defaults are the paper's Appendix D values; the presets in ``configs/preset`` shrink them.
+Defaults are those of ``configs/config.yaml``, whose comments give each value's source (App. D,
+TD-MPC2, IDQL, AFU or our choice); the presets in ``configs/preset`` shrink them.
 """
 
 from __future__ import annotations
@@ -94,7 +95,9 @@ class LossConfig:
     """MODIPLoss coefficients (Appendix D). ``tau`` is the EMA rate of the target networks.
 
     The paper does not give the EMA rate; 0.01 is TD-MPC2's. ``policy_coupled_targets`` is the
-    Table 4 ablation (TD target through Q(z', pi(z')) instead of Eq. (9)).
+    Table 4 ablation (TD target through Q(z', pi(z')) instead of Eq. (9)). ``rho_means`` and
+    ``indicator_vs`` choose the reading of App. D's "gradient reduction rho" in Eqs. (13)–(14)
+    (``objectives.value_advantage_loss``; defaults: AFU's code, which learns the optimal value).
     """
 
     gamma: float = 0.99
@@ -103,17 +106,25 @@ class LossConfig:
     reward_coef: float = 0.5
     value_coef: float = 0.1
     rho: float = 0.8
+    rho_means: Literal["kept", "reduced"] = "kept"
+    indicator_vs: Literal["target", "q"] = "target"
     tau: float = 0.01
     policy_coupled_targets: bool = False
 
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam, lr 3e-4, batch 256, gradient-norm clipping 10 (Appendix D)."""
+    """Adam, lr 3e-4, batch 256, gradient-norm clipping 10 (Appendix D).
+
+    ``sampler`` is how minibatch sequences are drawn within each replay part, which the paper
+    does not say (it follows RLPD for the mixing only): ``episode`` (TD-MPC2, episode-uniform)
+    or ``transition`` (RLPD, transition-uniform); see ``data.OfflineOnlineBuffer``.
+    """
 
     lr: float = 3e-4
     batch_size: int = 256
     grad_clip: float = 10.0
+    sampler: Literal["episode", "transition"] = "episode"
 
 
 @dataclass(frozen=True)

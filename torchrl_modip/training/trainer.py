@@ -168,6 +168,7 @@ class MODIPTrainer:
             beta_final=cfg.schedule.beta_final,
             beta_steps=cfg.schedule.beta_steps,
             chunk_len=cfg.policy.chunk,
+            sampler=cfg.optim.sampler,
         )
         loss = cfg.loss
         self.model_loss = MODIPLoss(
@@ -179,6 +180,8 @@ class MODIPTrainer:
             reward_coef=loss.reward_coef,
             value_coef=loss.value_coef,
             rho=loss.rho,
+            rho_means=loss.rho_means,
+            indicator_vs=loss.indicator_vs,
             policy_coupled=loss.policy_coupled_targets,
             actor=self.agent.actor if loss.policy_coupled_targets else None,
         )
@@ -378,14 +381,15 @@ class MODIPTrainer:
         return metrics
 
     def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
-        """One chunk-policy step on the first step of each slice, conditioned on ``h(s)``."""
+        """One chunk-policy step on the first step of each slice, conditioned on ``h(s)``; the
+        frozen BC policy of the regulariser reads its own frozen encoder's ``h_BC(s)``."""
         first = batch[:, 0]
+        obs = first.get("observation")
+        td = TensorDict({"action_chunk": first.get("action_chunk")}, batch_size=first.batch_size)
         with torch.no_grad():
-            latent = self.agent.world_model.encode(first.get("observation"))
-        td = TensorDict(
-            {"latent": latent, "action_chunk": first.get("action_chunk")},
-            batch_size=first.batch_size,
-        )
+            td.set("latent", self.agent.world_model.encode(obs))
+            if loss_module.reg_policy is not None:
+                td.set("bc_latent", self.agent.bc_encoder(obs))
         out = loss_module(td)
         loss = sum(value for key, value in out.items() if key.startswith("loss_"))
         self.policy_optim.zero_grad(set_to_none=True)
@@ -440,8 +444,6 @@ class MODIPTrainer:
                 )
         finally:
             self.agent.train()
-            if self.agent.bc_actor is not None:
-                self.agent.bc_actor.eval()
 
     def _eval_online(self) -> None:
         entry = {"env_steps": self.state.env_steps}
