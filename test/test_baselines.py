@@ -156,6 +156,8 @@ def test_collect_records_the_sac_policy(run_dir, tmp_path):
         else:
             assert 0.1 < gap.mean() < 0.3  # N(0, 0.3) noise, clipped: E|noise| ~ 0.24 at most
     env.close()
+    argv = ["task=halfcheetah", "dataset_id=test/hc/sac-v0", "episodes=1", f"root={tmp_path}"]
+    assert collect_main(argv + [f"policy=sac:{snapshot}"]) == 2  # a hopper policy
 
 
 def test_replay_up_to_a_snapshot_is_a_minari_dataset(run_dir, tmp_path):

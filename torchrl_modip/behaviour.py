@@ -106,11 +106,17 @@ def threshold_path(run_dir: str | Path, threshold: float) -> Path:
     return Path(run_dir) / f"return_{threshold:g}.pt"
 
 
-def load_sac_policy(path: str | Path) -> ProbabilisticActor:
-    """The acting SAC actor of a ``last.pt`` or ``return_<t>.pt`` (eval mode, CPU)."""
+def load_sac_policy(path: str | Path, obs_dim: int | None = None) -> ProbabilisticActor:
+    """The acting SAC actor of a ``last.pt`` or ``return_<t>.pt`` (eval mode, CPU); ValueError
+    when the file is not one, or its policy does not take ``obs_dim``-dim observations."""
     state = load_checkpoint(path)
     if "agent" not in state or "loss" not in state["agent"]:
         raise ValueError(f"{path} is not a checkpoint of python -m torchrl_modip.behaviour")
+    if obs_dim is not None and state["agent"]["obs_dim"] != obs_dim:
+        raise ValueError(
+            f"{path} is a {state['task']} policy on {state['agent']['obs_dim']}-dim "
+            f"observations, not {obs_dim}-dim ones"
+        )
     return SACAgent.from_state_dict(state["agent"]).actor.eval()
 
 

@@ -67,10 +67,12 @@ USAGE = (
 Policy = Callable[[object], np.ndarray]  # raw gymnasium observation -> action
 
 
-def _load_sac_policy(path: str, device: str) -> Callable:
+def _load_sac_policy(path: str, env: gym.Env, device: str) -> Callable:
     from torchrl_modip.behaviour import load_sac_policy  # entry point: imports point downward
 
-    actor = load_sac_policy(path).to(device)
+    space = env.observation_space  # the Box behind flat_observation
+    space = space["observation"] if isinstance(space, gym.spaces.Dict) else space
+    actor = load_sac_policy(path, space.shape[-1]).to(device)
 
     def deterministic(td):
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -93,7 +95,7 @@ def make_behaviour_policy(
             f"policy={policy!r} is neither 'random' nor a checkpoint file (or sac:<file>)"
         )
     if path != policy:
-        actor = _load_sac_policy(path, device)
+        actor = _load_sac_policy(path, env, device)
     else:
         try:
             from torchrl_modip.training import load_policy  # entry point: imports point downward
