@@ -146,13 +146,13 @@ def test_diffusion_bc_loss_trains_denoiser():
 
 
 # ----------------------------------------------------------------------------- actors
-@pytest.mark.parametrize(
-    "factory,kwargs",
-    [
-        (make_diffusion_actor, {"hidden": 32, "blocks": 1, "emb_dim": 16}),
-        (make_gaussian_actor, {"mlp_dim": 32}),
-    ],
-)
+SMALL_ACTORS = [
+    (make_diffusion_actor, {"hidden": 32, "blocks": 1, "emb_dim": 16}),
+    (make_gaussian_actor, {"mlp_dim": 32}),
+]
+
+
+@pytest.mark.parametrize("factory,kwargs", SMALL_ACTORS)
 def test_actor_interface(factory, kwargs):
     actor = factory(OBS, ACT, chunk=4, **kwargs)
     policy = get_chunk_policy(actor)
@@ -175,6 +175,16 @@ def test_actor_interface(factory, kwargs):
     assert not torch.allclose(r1["action_chunk"], r2["action_chunk"])
     with pytest.raises(NotImplementedError, match="log-probability"):
         actor.get_dist(td.clone()).log_prob(out["action_chunk"])
+
+
+@pytest.mark.parametrize("factory,kwargs", SMALL_ACTORS)
+def test_actor_without_its_condition_key_names_it(factory, kwargs):
+    """Issue 9.6: an actor reading ``"observation"`` fed a TD with ``"latent"`` only says so."""
+    actor = factory(LAT, ACT, **kwargs)
+    td = TensorDict(latent=torch.randn(2, LAT), batch_size=[2])
+    for call in (actor, actor.get_dist):
+        with pytest.raises(KeyError, match=r"'observation'.*latent.*in_key="):
+            call(td.clone())
 
 
 def test_get_chunk_policy_rejects_other_modules():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import io
 import pickle
 
 import numpy as np
@@ -10,9 +11,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
-from torchrl.collectors import Collector
+from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Bounded
 from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.weight_update import MultiProcessWeightSyncScheme
 
 from torchrl_modip.envs import make_env
 from torchrl_modip.modules import (
@@ -353,6 +355,15 @@ def test_actor_prior_and_bad_arguments():
         _planner(num_elites=1000)
 
 
+def test_missing_observation_key_names_it():
+    """Issue 9.6: a TD without the observation key fails with a ``KeyError`` that names it."""
+    planner = _planner(observation_key="obs")
+    td = TensorDict(observation=X0, batch_size=[1])
+    for call in (planner, planner.planning):
+        with pytest.raises(KeyError, match=r"'obs'.*observation.*observation_key="):
+            call(td.clone())
+
+
 PRIORS = ["diffusion actor", "gaussian actor", "gaussian", None]
 
 
@@ -494,3 +505,28 @@ def test_collector_on_halfcheetah(batched):
             assert not received[:, t].any()
         else:
             torch.testing.assert_close(received[:, t], returned[:, t - 1])
+
+
+def test_planner_pickles_and_serves_a_multi_process_collector_after_a_collector():
+    """Issue 9.5: evaluate with a ``Collector``, then pickle the planner, save it and hand it to a
+    ``MultiSyncCollector`` (the collector registers itself with its policy by weak reference)."""
+    planner = _small_modip_planner()
+    make = functools.partial(make_env, "halfcheetah", seed=0)
+    kwargs = {"frames_per_batch": 4, "total_frames": 4, "auto_register_policy_transforms": True}
+    collector = Collector(make(), policy=planner, **kwargs)
+    next(iter(collector))
+    collector.shutdown()
+    pickle.loads(pickle.dumps(planner))
+    torch.save(planner, io.BytesIO())
+    # The collector's shutdown leaves its weight-sync scheme running, and the scheme's __del__
+    # blocks at interpreter exit (torchrl 0.14.1): pass one and shut it down here.
+    scheme = MultiProcessWeightSyncScheme()
+    collector = MultiSyncCollector(
+        [make], policy=planner, weight_sync_schemes={"policy": scheme}, **kwargs
+    )
+    try:
+        batch = next(iter(collector))
+    finally:
+        collector.shutdown()
+        scheme.shutdown()
+    assert batch.numel() == 4 and batch["action"].abs().max() <= 1

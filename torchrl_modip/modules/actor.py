@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModule
 from torch import Tensor, nn
 from torch import distributions as D
@@ -94,13 +95,33 @@ class _ConditionPassthrough(nn.Module):
         return cond
 
 
+class _ConditionReader(TensorDictModule):
+    """The actor's first module: a missing condition key raises a ``KeyError`` that names it.
+
+    Without the key, TensorDict hands ``None`` on and the actor fails later with an unrelated
+    message; an actor reading ``"observation"`` fed latents (``"latent"``) is the usual cause.
+    """
+
+    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+        key = self.in_keys[0]
+        if tensordict.get(key, None) is None:
+            present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
+            raise KeyError(
+                f"The actor reads its condition from {key!r}, which the input does not have "
+                f"(keys: {', '.join(present)}). Build it with in_key=<key> "
+                f"(make_diffusion_actor, make_gaussian_actor, make_chunk_actor)."
+            )
+        return super().forward(tensordict, *args, **kwargs)
+
+
 def make_chunk_actor(
     policy: nn.Module,
     *,
     in_key: str = "observation",
     spec: Composite | None = None,
 ) -> ProbabilisticActor:
-    """Wrap a chunk policy as a ``ProbabilisticActor`` reading ``in_key``.
+    """Wrap a chunk policy as a ``ProbabilisticActor`` reading ``in_key`` (an input without it
+    raises a ``KeyError`` naming it and the keys present).
 
     Writes ``"action"`` ``[A]`` and ``"action_chunk"`` ``[H_π, A]``. The default interaction type
     is RANDOM (a fresh sample per call); under
@@ -112,7 +133,7 @@ def make_chunk_actor(
             action=Bounded(-1.0, 1.0, shape=(policy.action_dim,)),
             action_chunk=Bounded(-1.0, 1.0, shape=(policy.chunk, policy.action_dim)),
         )
-    params = TensorDictModule(_ConditionPassthrough(policy), in_keys=[in_key], out_keys=[in_key])
+    params = _ConditionReader(_ConditionPassthrough(policy), in_keys=[in_key], out_keys=[in_key])
     return ProbabilisticActor(
         params,
         in_keys={"cond": in_key},

@@ -57,6 +57,18 @@ class _PlanningSpecEnv(EnvBase):
     def _set_seed(self, seed):
         return seed
 
+    def __getstate__(self) -> dict:
+        """The state without a collector's weak reference, which does not pickle.
+
+        A ``Collector`` calls ``register_collector`` on its policy when the policy has one; the
+        planner, a ``TensorDictModule``, forwards that lookup to this env (its ``module``), so
+        the collector's weak reference lands here and would make the planner unpicklable (no
+        ``torch.save``, no multi-process collector) once any collector has used it.
+        """
+        state = dict(super().__getstate__())
+        state.pop("_collector", None)
+        return state
+
 
 def _leaf_action_spec(action_spec: TensorSpec, action_key: NestedKey) -> TensorSpec:
     """The per-env action spec: the leaf of a Composite, without batch dims of a batched env."""
@@ -118,7 +130,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             at every candidate's terminal latent, Eq. (1)) or ``"none"``.
         policy_only: act with the first action of one prior chunk, without planning.
         exploration_std: std of Gaussian noise added to the executed action (data collection).
-        observation_key, action_key, mean_key: TensorDict keys read and written.
+        observation_key, action_key, mean_key: TensorDict keys read and written (an input
+            without ``observation_key`` raises a ``KeyError`` naming it and the keys present).
         amp_dtype: run networks under ``torch.autocast`` with this dtype (e.g. ``torch.bfloat16``
             on CPUs with AMX; the fused evaluator casts its weights instead); returns, means and
             stds stay float32. ``None``: full precision.
@@ -261,7 +274,14 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
 
     def _plan_tensordict(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         batch, horizon, adim = tensordict.batch_size, self.horizon, self.action_dim
-        obs = tensordict.get(self.observation_key)
+        obs = tensordict.get(self.observation_key, None)
+        if obs is None:  # the warm start and "is_init" are optional: without them, a cold start
+            present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
+            raise KeyError(
+                f"{type(self).__name__} reads the observation from {self.observation_key!r}, "
+                f"which the input does not have (keys: {', '.join(present)}). Build the planner "
+                f"with observation_key=<key>."
+            )
         prev_mean = tensordict.get(self.mean_key, None)
         is_init = tensordict.get("is_init", None)
         action, mean = self.plan(
