@@ -47,8 +47,8 @@ planner:                 # DP-guided MPPI
   terminal: value        # value (Eq. (6)) | q | none (Table 3 ablations)
   policy_only: false
   exploration_std: 0.0    # [ours] std of Gaussian noise on executed actions during collection
-  precision: float32      # float32 | bfloat16 (autocast; fast on CPUs with AMX)
-  compile: false          # torch.compile the planner's rollout
+  precision: auto         # auto | float32 | bfloat16 (autocast); auto: bf16 on CUDA or AMX CPUs
+  compile: auto           # auto | true | false: torch.compile the planner (auto: where bf16 is)
 
 loss:                    # MODIPLoss, Eq. (3)
   gamma: 0.99            # [D]
@@ -67,6 +67,7 @@ optim:
   batch_size: 256        # [D]
   grad_clip: 10.0        # [D]
   sampler: episode       # [TD-MPC2] episode | transition (RLPD): how replay sequences are drawn
+  precision: auto        # auto | float32 | bfloat16: autocast of the updates (auto as planner's)
 
 schedule:                # [C] beta(t) online fraction, lambda(t) BC-regulariser weight; values [D]
   beta0: 0.05

@@ -4,7 +4,16 @@ import pytest
 import torch
 from torch import nn
 
-from torchrl_modip.nn import LNResNet, NormedLinear, SimNorm, SinusoidalPosEmb, mlp, zero_init_
+from torchrl_modip.nn import (
+    LNResNet,
+    Mish,
+    NormedLinear,
+    SimNorm,
+    SinusoidalPosEmb,
+    mish,
+    mlp,
+    zero_init_,
+)
 
 
 def test_simnorm_groups_sum_to_one():
@@ -69,3 +78,20 @@ def test_sinusoidal_pos_emb():
     assert torch.linalg.matrix_rank(out) == 5  # distinct steps map to distinct embeddings
     with pytest.raises(ValueError):
         SinusoidalPosEmb(7)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.bfloat16, torch.float16])
+def test_mish_matches_aten_values_and_gradients(dtype):
+    """Our Mish is ATen's function (values and gradients), with no overflow at large inputs."""
+    x = torch.cat([torch.linspace(-30, 30, 601), torch.tensor([-1e4, 1e4])]).to(dtype)
+    ours, ref = x.clone().requires_grad_(True), x.clone().requires_grad_(True)
+    tol = {"atol": 1e-5, "rtol": 1e-5} if dtype in (torch.float32, torch.float64) else {}
+    y = Mish()(ours)
+    torch.testing.assert_close(y, nn.functional.mish(ref), **tol)
+    y.sum().backward()
+    nn.functional.mish(ref).sum().backward()
+    torch.testing.assert_close(ours.grad, ref.grad, **tol)
+    with torch.no_grad():
+        torch.testing.assert_close(mish(x), nn.functional.mish(x), **tol)
+    assert torch.isfinite(y).all() and torch.isfinite(ours.grad).all()
+    assert isinstance(mlp(3, [4], 2)[0].act, Mish)  # the default activation of our MLPs

@@ -16,6 +16,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
 from torchrl_modip.evaluate import run as evaluate_run
+from torchrl_modip.nn import Mish
+from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training import (
     ConfigError,
     LinearSchedule,
@@ -353,3 +355,52 @@ def test_every_numeric_default_names_its_source():
     IDQL, AFU or our choice), once, on its line or on its section's line."""
     assert _untagged_values((CONFIG_DIR / "config.yaml").read_text()) == []
     assert "denoising_steps" in _untagged_values("policy:\n  denoising_steps: 5\n")
+
+
+def test_fast_update_path_learns_the_same(minari_root, tmp_path):
+    """Fused Adam and our Mish (the update's fast path here) give the losses of per-tensor Adam
+    and ATen's Mish over 20 updates from one seed, within float rounding (rtol 1e-3)."""
+    losses = []
+    for fast in (True, False):
+        torch.manual_seed(0)
+        trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path / str(fast)))
+        if not fast:
+            for module in trainer.agent.modules():
+                for name, child in module.named_children():
+                    if isinstance(child, Mish):
+                        setattr(module, name, torch.nn.Mish())
+            trainer.model_optim = torch.optim.Adam(trainer.model_params, lr=3e-4)
+            trainer.policy_optim = torch.optim.Adam(trainer.policy_params, lr=3e-4)
+        trainer.agent.freeze_bc()
+        trainer._build_distill_loss()
+        torch.manual_seed(1)
+        run = [trainer._online_update() for _ in range(20)]
+        losses.append({k: torch.stack([m[k] for m in run]) for k in run[0] if k.startswith("loss")})
+    for key in losses[0]:
+        torch.testing.assert_close(losses[0][key], losses[1][key], rtol=1e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "precision, compile, device, expected",
+    [
+        ("float32", "auto", "cpu", (None, False)),
+        ("bfloat16", False, "cpu", (torch.bfloat16, False)),
+        ("float32", True, "cpu", (None, True)),
+        ("auto", "auto", "cuda", (torch.bfloat16, True)),
+    ],
+)
+def test_resolve_precision(precision, compile, device, expected):
+    dtype, compiled, note = resolve_precision(precision, compile, device)
+    assert (dtype, compiled) == expected
+    assert note.startswith("bfloat16" if dtype else "float32")
+
+
+def test_auto_precision_follows_the_machine(monkeypatch):
+    """auto: bfloat16 + compile only on a CPU with AMX and a C++ compiler (or CUDA)."""
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert resolve_precision("auto", "auto", "cpu")[:2] == (None, False)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert resolve_precision("auto", "auto", "cpu")[:2] == (torch.bfloat16, True)
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    dtype, compiled, note = resolve_precision("auto", "auto", "cpu")
+    assert (dtype, compiled) == (None, False) and "compiler" in note

@@ -1,7 +1,8 @@
 """Network building blocks shared by every MODIP component (TD-MPC2 ``common/layers.py`` style).
 
 One definition each: :class:`SimNorm`, :class:`NormedLinear`, :func:`mlp`, :class:`LNResNet`
-(the IDQL denoiser trunk) and :class:`SinusoidalPosEmb` (diffusion-step embedding).
+(the IDQL denoiser trunk), :class:`SinusoidalPosEmb` (diffusion-step embedding) and
+:class:`Mish` (the activation of the world model and the DP, with a faster CPU kernel).
 """
 
 from __future__ import annotations
@@ -12,7 +13,61 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["SimNorm", "NormedLinear", "mlp", "zero_init_", "LNResNet", "SinusoidalPosEmb"]
+__all__ = [
+    "Mish",
+    "mish",
+    "SimNorm",
+    "NormedLinear",
+    "mlp",
+    "zero_init_",
+    "LNResNet",
+    "SinusoidalPosEmb",
+]
+
+
+def _tanh_softplus(x: Tensor) -> Tensor:
+    """tanh(softplus(x)) = n / (n + 2) with n = e^x (e^x + 2): no cancellation for x << 0; x is
+    capped at 20, where the value is 1 in float32, so n stays finite."""
+    e = torch.exp(x.clamp(max=20.0))
+    n = e * (e + 2)
+    return n / (n + 2)
+
+
+class _MishFunction(torch.autograd.Function):
+    """Mish with a hand-written backward: d/dx = t + x (1 - t^2) sigmoid(x), t = tanh(sp(x))."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        t = _tanh_softplus(x)
+        ctx.save_for_backward(x, t)
+        return x * t
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        x, t = ctx.saved_tensors
+        return grad * (t + x * (1 - t * t) * torch.sigmoid(x))
+
+
+def mish(x: Tensor) -> Tensor:
+    """Mish(x) = x tanh(softplus(x)), computed from one exp (and a sigmoid in the backward).
+
+    Why not ``F.mish``: on this project's AVX2 CPU machine ATen's Mish kernels (tanh, log1p) are
+    the slowest ops of an update; this form is 2.2x faster forward + backward and 3x forward
+    alone (``benchmarks/update.py``), and ``torch.compile`` fuses it into one pass. Same values
+    up to float rounding (tested against ``F.mish``).
+    """
+    if x.dtype in (torch.float16, torch.bfloat16):  # computed in float32, as ATen does
+        return mish(x.float()).to(x.dtype)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _MishFunction.apply(x)
+    return x * _tanh_softplus(x)
+
+
+class Mish(nn.Module):
+    """``nn.Mish`` computed by :func:`mish` (no parameters; checkpoints are interchangeable)."""
+
+    def forward(self, x: Tensor) -> Tensor:
+        return mish(x)
 
 
 class SimNorm(nn.Module):
@@ -62,7 +117,7 @@ def mlp(
     hidden_dims: list[int],
     out_dim: int,
     *,
-    act: type[nn.Module] = nn.Mish,
+    act: type[nn.Module] = Mish,
     layer_norm: bool = True,
     dropout: float = 0.0,
     out_act: nn.Module | None = None,
@@ -119,7 +174,7 @@ class LNResNet(nn.Module):
         hidden: int = 256,
         blocks: int = 3,
         dropout: float = 0.1,
-        act: type[nn.Module] = nn.Mish,
+        act: type[nn.Module] = Mish,
     ):
         super().__init__()
         self.net = nn.Sequential(

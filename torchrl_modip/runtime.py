@@ -1,7 +1,14 @@
-"""Process-level settings for fast CPU planning (called by the entry points, not by the library).
+"""Process-level settings and machine facts for fast planning and updates.
 
-Why: a plan allocates and frees a few hundred activation buffers of ~1 MiB (every matmul and
-fused kernel writes a fresh one; PyTorch has no caching allocator on CPU). glibc's malloc hands
+:func:`fast_bfloat16` says whether bfloat16 + ``torch.compile`` pays on a device (CUDA, or a CPU
+with AMX and a C++ compiler for inductor); :func:`resolve_precision` turns the configs'
+``precision``/``compile`` settings (``auto`` by default) into what runs. On CPUs without AMX,
+bfloat16 matmuls are emulated: measured on this project's AVX2 machine, a bfloat16 update took
+about 10x the float32 one, so ``auto`` keeps float32 there.
+
+:func:`keep_freed_memory` (called by the entry points, not by the library): why: a plan
+allocates and frees a few hundred activation buffers of ~1 MiB (every matmul and fused kernel
+writes a fresh one; PyTorch has no caching allocator on CPU). glibc's malloc hands
 buffers of that size back to the kernel when they are freed (``mmap`` chunks, or by trimming the
 heap top), so the next plan takes a page fault for every 4 KiB page again. Measured with the
 paper's planner budget on the 2-vCPU machine: 270 to 29,000 minor faults per plan depending on
@@ -12,8 +19,11 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import shutil
 
-__all__ = ["keep_freed_memory"]
+import torch
+
+__all__ = ["fast_bfloat16", "keep_freed_memory", "resolve_precision"]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
 _MMAP_THRESHOLD_MAX = 32 * 1024 * 1024  # glibc's largest accepted value on 64-bit systems
@@ -36,3 +46,32 @@ def keep_freed_memory(trim_threshold: int = 1 << 30) -> bool:
     trim = min(trim_threshold, 2**31 - 1)  # an int, as mallopt takes it
     kept = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX)
     return bool(kept and mallopt(_M_TRIM_THRESHOLD, trim))
+
+
+def fast_bfloat16(device: str | torch.device) -> tuple[bool, str]:
+    """Whether bfloat16 autocast and ``torch.compile`` are the fast path on ``device``, and why."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return True, "CUDA"
+    if device.type != "cpu":
+        return False, f"{device.type} device"
+    if not torch.cpu._is_amx_tile_supported():
+        return False, f"CPU without AMX ({torch.backends.cpu.get_cpu_capability()})"
+    if shutil.which("g++") is None and shutil.which("c++") is None:
+        return False, "no C++ compiler for torch.compile"
+    return True, "CPU with AMX and a C++ compiler"
+
+
+def resolve_precision(
+    precision: str, compile: bool | str, device: str | torch.device
+) -> tuple[torch.dtype | None, bool, str]:
+    """``(autocast dtype or None for float32, compile?, one-line note)`` for a setting.
+
+    ``precision``: ``auto`` (bfloat16 where :func:`fast_bfloat16` says so), ``float32`` or
+    ``bfloat16``; ``compile``: ``auto`` (on where bfloat16 is fast) or a bool.
+    """
+    fast, why = fast_bfloat16(device)
+    bf16 = precision == "bfloat16" or (precision == "auto" and fast)
+    compiled = fast if compile == "auto" else bool(compile)
+    note = f"{'bfloat16' if bf16 else 'float32'}, {'compiled' if compiled else 'eager'} ({why})"
+    return (torch.bfloat16 if bf16 else None), compiled, note

@@ -7,7 +7,7 @@ import math
 import torch
 from torch import Tensor, nn
 
-from torchrl_modip.nn import LNResNet, SinusoidalPosEmb
+from torchrl_modip.nn import LNResNet, Mish, SinusoidalPosEmb
 
 __all__ = ["squaredcos_cap_v2_betas", "DiffusionChunkPolicy"]
 
@@ -71,7 +71,7 @@ class DiffusionChunkPolicy(nn.Module):
         self.step_emb = nn.Sequential(
             SinusoidalPosEmb(emb_dim),
             nn.Linear(emb_dim, 2 * emb_dim),
-            nn.Mish(),
+            Mish(),
             nn.Linear(2 * emb_dim, emb_dim),
         )
         self.denoiser = LNResNet(

@@ -8,8 +8,8 @@ weights and evaluates the same functions with fewer, larger ops:
 - the dynamics and reward heads share their input ``[z, a]``: their first layers run as one
   matmul (``[z, a] @ [W_dyn; W_rew]^T``);
 - the two heads' hidden layers run as one batched matmul; the critic's two V heads likewise;
-- Mish is written as ``x - 2x / ((1 + e^x)^2 + 1)`` (the same function as ``x tanh(softplus x)``,
-  algebraically), which ``torch.compile`` fuses with the LayerNorm into one vectorised pass;
+- Mish is :func:`torchrl_modip.nn.mish` (``x tanh(softplus x)`` from one ``exp``), which
+  ``torch.compile`` fuses with the LayerNorm into one vectorised pass;
 - optionally in bfloat16 (AMX matmuls) with returns accumulated in float32.
 
 Weights are gathered (stacked, cast) again only when a parameter changes (its version counter or
@@ -27,18 +27,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_modip.modules import Critic, LatentWorldModel
-from torchrl_modip.nn import NormedLinear, SimNorm
-
-
-def _mish(x: Tensor) -> Tensor:
-    """Mish(x) = x tanh(softplus(x)) = x - 2x / ((1 + e^x)^2 + 1); e^x is capped (Mish(x) = x).
-
-    The rewritten form is for ``torch.compile``, which fuses it into one pass; eager, its five
-    elementwise ops are slower than ATen's single Mish kernel."""
-    if not torch.compiler.is_compiling():
-        return F.mish(x)
-    e = torch.exp(x.clamp(max=20.0)) + 1
-    return x - 2 * x / (e * e + 1)
+from torchrl_modip.nn import Mish, NormedLinear, SimNorm, mish
 
 
 @dataclass(frozen=True)
@@ -59,7 +48,7 @@ def _kind(layer: nn.Module) -> _LayerKind | None:
     eps = ln.eps if isinstance(ln, nn.LayerNorm) else None
     if isinstance(ln, nn.LayerNorm) and not ln.elementwise_affine:
         return None
-    if type(act) is nn.Mish:
+    if type(act) in (Mish, nn.Mish):
         return _LayerKind(eps, "mish")
     if type(act) is nn.ELU and act.alpha == 1.0:
         return _LayerKind(eps, "elu")
@@ -95,7 +84,7 @@ def _apply(x: Tensor, kind: _LayerKind, gain: Tensor | None, shift: Tensor | Non
     if kind.layer_norm_eps is not None:
         x = _layer_norm(x, kind.layer_norm_eps, gain, shift)
     if kind.act == "mish":
-        x = _mish(x)
+        x = mish(x)
     elif kind.act == "elu":
         x = F.elu(x)
     elif kind.act == "simnorm":

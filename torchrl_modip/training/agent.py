@@ -23,6 +23,7 @@ from torchrl_modip.modules import (
     make_gaussian_actor,
 )
 from torchrl_modip.planners import DPGuidedMPPIPlanner
+from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training.checkpoint import load_checkpoint
 from torchrl_modip.training.config import PlannerConfig, TrainConfig
 
@@ -112,6 +113,7 @@ class MODIPAgent(nn.Module):
         """The DP-guided MPPI planner over this agent's networks (a TorchRL policy)."""
         c = planner_cfg
         device = next(self.world_model.parameters()).device
+        amp_dtype, compile, _ = resolve_precision(c.precision, c.compile, device)
         spec = Bounded(-1.0, 1.0, shape=(self.action_dim,), device=device)
         return DPGuidedMPPIPlanner(
             self.world_model,
@@ -130,8 +132,8 @@ class MODIPAgent(nn.Module):
             policy_only=c.policy_only,
             exploration_std=c.exploration_std if exploration_std is None else exploration_std,
             gamma=self.gamma,
-            amp_dtype=torch.bfloat16 if c.precision == "bfloat16" else None,
-            compile=c.compile,
+            amp_dtype=amp_dtype,
+            compile=compile,
         ).to(device)
 
     def agent_state(self) -> dict:

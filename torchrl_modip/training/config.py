@@ -85,9 +85,9 @@ class PlannerConfig:
     policy_only: bool = False
     exploration_std: float = 0.0
     # Speed options of the planner implementation (same algorithm): bfloat16 autocast of the
-    # networks and torch.compile of the rollout.
-    precision: Literal["float32", "bfloat16"] = "float32"
-    compile: bool = False
+    # networks and torch.compile of the rollout; auto: both where they pay (runtime.fast_bfloat16).
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    compile: bool | Literal["auto"] = "auto"
 
 
 @dataclass(frozen=True)
@@ -125,6 +125,7 @@ class OptimConfig:
     batch_size: int = 256
     grad_clip: float = 10.0
     sampler: Literal["episode", "transition"] = "episode"
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"  # autocast of the loss forwards
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,7 @@ from tqdm import tqdm
 
 from torchrl_modip.data import OfflineOnlineBuffer, check_dataset_matches_env
 from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss
+from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
@@ -188,8 +189,15 @@ class MODIPTrainer:
         self.target_updater = SoftUpdate(self.model_loss, tau=loss.tau)
         self.model_params = [p for p in self.model_loss.parameters() if p.requires_grad]
         self.policy_params = list(self.agent.actor.parameters())
-        self.model_optim = torch.optim.Adam(self.model_params, lr=cfg.optim.lr)
-        self.policy_optim = torch.optim.Adam(self.policy_params, lr=cfg.optim.lr)
+        # fused: one kernel per step for all parameters (Adam's per-tensor loop was ~10 %)
+        self.model_optim = torch.optim.Adam(self.model_params, lr=cfg.optim.lr, fused=True)
+        self.policy_optim = torch.optim.Adam(self.policy_params, lr=cfg.optim.lr, fused=True)
+        self.amp_dtype, _, update_note = resolve_precision(cfg.optim.precision, False, self.device)
+        _, _, planner_note = resolve_precision(
+            cfg.planner.precision, cfg.planner.compile, self.device
+        )
+        if cfg.progress:
+            print(f"updates: {update_note.split(', ')[0]}; planner: {planner_note}")
         self.bc_loss = DiffusionBCLoss(self.agent.actor)  # Eq. (4), offline stage
         self.distill_loss: DiffusionBCLoss | None = None  # Eq. (5), built once BC is frozen
         s = cfg.schedule
@@ -368,16 +376,20 @@ class MODIPTrainer:
 
     # ------------------------------------------------------------------ updates
     def _model_update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One Eq. (3) step on ``[B, H]`` slices, gradient clipping, EMA target update."""
-        out = self.model_loss(batch)
-        loss = self.model_loss.total(out)
+        """One Eq. (3) step on ``[B, H]`` slices, gradient clipping, EMA target update.
+
+        Metrics stay tensors (no host synchronisation per update); they are read once per log
+        line."""
+        with self._autocast():
+            out = self.model_loss(batch)
+            loss = self.model_loss.total(out)
         self.model_optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = clip_grad_norm_(self.model_params, self.cfg.optim.grad_clip)
         self.model_optim.step()
         self.target_updater.step()
-        metrics = {key: float(value.detach()) for key, value in out.items()}
-        metrics["grad_norm_model"] = float(grad_norm)
+        metrics = {key: value.detach() for key, value in out.items()}
+        metrics["grad_norm_model"] = grad_norm
         return metrics
 
     def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
@@ -386,18 +398,19 @@ class MODIPTrainer:
         first = batch[:, 0]
         obs = first.get("observation")
         td = TensorDict({"action_chunk": first.get("action_chunk")}, batch_size=first.batch_size)
-        with torch.no_grad():
+        with torch.no_grad(), self._autocast():
             td.set("latent", self.agent.world_model.encode(obs))
             if loss_module.reg_policy is not None:
                 td.set("bc_latent", self.agent.bc_encoder(obs))
-        out = loss_module(td)
-        loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+        with self._autocast():
+            out = loss_module(td)
+            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
         self.policy_optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = clip_grad_norm_(self.policy_params, self.cfg.optim.grad_clip)
         self.policy_optim.step()
-        metrics = {key: float(value.detach()) for key, value in out.items()}
-        metrics["grad_norm_policy"] = float(grad_norm)
+        metrics = {key: value.detach() for key, value in out.items()}
+        metrics["grad_norm_policy"] = grad_norm
         return metrics
 
     def _bc_update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -411,7 +424,7 @@ class MODIPTrainer:
         metrics.update(self._policy_update(batch, self.distill_loss))
         metrics["beta"] = self.buffer.beta(t)
         metrics["lambda"] = self.distill_loss.reg_coef
-        metrics["online_fraction"] = float(batch.get("is_online")[:, 0].float().mean())
+        metrics["online_fraction"] = batch.get("is_online")[:, 0].float().mean()
         self.state.updates += 1
         return metrics
 
@@ -422,6 +435,12 @@ class MODIPTrainer:
                 reg_actor=self.agent.bc_actor,
                 reg_coef=self.reg_schedule(self.state.updates),
             )
+
+    def _autocast(self):
+        """bfloat16 autocast of the update's forwards where ``optim.precision`` resolves to it."""
+        return torch.autocast(
+            self.device.type, dtype=self.amp_dtype or torch.float32, enabled=bool(self.amp_dtype)
+        )
 
     # ------------------------------------------------------------------ evaluation
     def _evaluate(self, mode: str, *, bc: bool = False) -> EvalResult:
@@ -568,7 +587,12 @@ class _PlanTimer:
 
 
 def _mean(logs: dict[str, list]) -> dict[str, float]:
-    return {key: float(np.mean(values)) for key, values in logs.items() if values}
+    """Means of logged values (floats or 0-d tensors), read from the device once per key."""
+    return {
+        key: torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in values]).mean().item()
+        for key, values in logs.items()
+        if values
+    }
 
 
 def train(cfg: TrainConfig, **kwargs) -> dict:

@@ -1,0 +1,129 @@
+"""Cost of one MODIP online update, and where it goes: today's path against the previous one.
+
+One online update (``MODIPTrainer._online_update``) is a world-model + critic step (Eq. (3):
+forward, backward, clipping, Adam, EMA) followed by a DP distillation step (Eq. (5): the
+denoising loss on the replay's chunks and on chunks sampled from the frozen BC policy). This
+script builds a real trainer (hopper env, a random-policy dataset recorded here, the online part
+filled with the same data) at the ``quick`` or ``paper`` sizes and times, in interleaved rounds
+in one process:
+
+- ``full``: ``_online_update()`` (buffer sample included);
+- ``model``: the world-model + critic step alone, ``policy``: the DP step alone, ``reg sample``:
+  drawing the regulariser's chunks from the frozen BC policy (part of ``policy``).
+
+Variants: ``now`` (the library as it is: fused Adam, our Mish) and ``before`` (per-tensor Adam
+and ATen's Mish, the path before this benchmark existed). Thread CPU time is reported beside
+wall time: on a shared VM a preempted process loses wall time, not CPU time.
+
+    python benchmarks/update.py [--size quick|paper] [--threads 1] [--rounds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from torch import nn
+
+from torchrl_modip.collect import collect
+from torchrl_modip.data import DatasetError, load_minari
+from torchrl_modip.nn import Mish
+from torchrl_modip.runtime import keep_freed_memory
+from torchrl_modip.training import MODIPTrainer, TrainConfig
+
+SIZES = {  # the presets' network and batch sizes (configs/preset/*.yaml, config.yaml)
+    "quick": {"model": {"enc_dim": 128, "mlp_dim": 256}, "policy": {"emb_dim": 128}, "bs": 128},
+    "paper": {"model": {"enc_dim": 256, "mlp_dim": 512}, "policy": {"emb_dim": 256}, "bs": 256},
+}
+
+
+def make_trainer(size: str, dataset, run_dir: str, before: bool) -> MODIPTrainer:
+    s = SIZES[size]
+    cfg = TrainConfig.from_dict(
+        {
+            "model": s["model"],
+            "policy": s["policy"],
+            "optim": {"batch_size": s["bs"], "precision": "float32"},
+            "planner": {"precision": "float32", "compile": False},
+            "progress": False,
+            "logger": "none",
+        }
+    )
+    trainer = MODIPTrainer(cfg, dataset=dataset, run_dir=run_dir)
+    trainer.agent.freeze_bc()
+    trainer._build_distill_loss()
+    trainer.buffer.extend(dataset[: 5 * s["bs"]].clone())  # online part: beta(t) of the run
+    if before:
+        for module in trainer.agent.modules():
+            for name, child in module.named_children():
+                if isinstance(child, Mish):
+                    setattr(module, name, nn.Mish())
+        lr = cfg.optim.lr
+        trainer.model_optim = torch.optim.Adam(trainer.model_params, lr=lr)
+        trainer.policy_optim = torch.optim.Adam(trainer.policy_params, lr=lr)
+    return trainer
+
+
+def timed(fn) -> tuple[float, float]:
+    wall, cpu = time.perf_counter(), time.thread_time()
+    fn()
+    return time.perf_counter() - wall, time.thread_time() - cpu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--size", choices=SIZES, default="paper")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--rounds", type=int, default=20)
+    parser.add_argument("--root", default="/tmp/modip_update_bench")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    dataset_id = "bench/hopper/random-v0"
+    try:
+        dataset = load_minari(dataset_id, root=args.root)
+    except DatasetError:  # first run: record it
+        collect("hopper", dataset_id, 100, root=args.root, seed=0)
+        dataset = load_minari(dataset_id, root=args.root)
+
+    trainers = {
+        name: make_trainer(args.size, dataset, f"{args.root}/run_{name}", name == "before")
+        for name in ("now", "before")
+    }
+    results: dict[tuple[str, str], list[tuple[float, float]]] = {}
+    for _ in range(args.rounds):
+        for name, tr in trainers.items():
+            batch = tr.buffer.sample(tr.state.updates)
+            first = batch[:, 0]
+            bc_latent = tr.agent.bc_encoder(first["observation"])
+            parts = {
+                "full": tr._online_update,
+                "model": lambda tr=tr, b=batch: tr._model_update(b),
+                "policy": lambda tr=tr, b=batch: tr._policy_update(b, tr.distill_loss),
+                "reg sample": lambda tr=tr, z=bc_latent: tr.distill_loss.reg_policy.sample_chunks(
+                    z, 1
+                ),
+            }
+            for part, fn in parts.items():
+                results.setdefault((name, part), []).append(timed(fn))
+
+    skip = min(3, args.rounds - 1)  # warm-up rounds
+    print(f"size={args.size} threads={args.threads} rounds={args.rounds} (median after warm-up)")
+    print("| part | now wall ms | now cpu ms | before wall ms | before cpu ms | before/now (cpu) |")
+    print("|---|---|---|---|---|---|")
+    for part in ("full", "model", "policy", "reg sample"):
+        row = []
+        for name in ("now", "before"):
+            values = results[(name, part)][skip:]
+            row += [1e3 * statistics.median(v[0] for v in values)]
+            row += [1e3 * statistics.median(v[1] for v in values)]
+        print(
+            f"| {part} | {row[0]:.1f} | {row[1]:.1f} | {row[2]:.1f} | {row[3]:.1f} | "
+            f"{row[3] / row[1]:.2f}x |"
+        )
+
+
+if __name__ == "__main__":
+    main()
