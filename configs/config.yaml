@@ -85,7 +85,7 @@ offline:
 online:
   total_steps: 1000000   # [C] env steps of online fine-tuning (Table 1: 10^6)
   frames_per_batch: 1000 # [ours] env steps per collector batch (updates run after each batch)
-  num_envs: 1            # [ours] > 1 uses MultiSyncCollector over worker processes
+  num_envs: 1            # [ours] envs stepped in one process, planned for in one batched call
   updates_per_step: 1.0  # [TD-MPC2] gradient updates per env step
   online_capacity: 1000000  # [TD-MPC2] online buffer size
 

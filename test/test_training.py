@@ -17,6 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_modip.collect import collect
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.nn import Mish
+from torchrl_modip.planners import DPGuidedMPPIPlanner
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training import (
     ConfigError,
@@ -326,10 +327,25 @@ def test_resume_continues_to_the_same_final_step(minari_root, tmp_path):
 
 @pytest.mark.slow
 def test_multi_env_collection(minari_root, tmp_path):
-    """``online.num_envs=2``: MultiSyncCollector workers, weights synced after each update round."""
+    """``online.num_envs=2``: both envs step in one process and are planned for in one batched
+    planner call per step (observations [2, obs_dim]); the online part stores both streams."""
     cfg = hopper_cfg(minari_root, tmp_path, "online.num_envs=2")
-    results = MODIPTrainer(cfg).train()
+    trainer = MODIPTrainer(cfg)
+    batches = []
+    original = DPGuidedMPPIPlanner.forward
+
+    def recording(planner, tensordict):
+        batches.append(tuple(tensordict.batch_size))
+        return original(planner, tensordict)
+
+    DPGuidedMPPIPlanner.forward = recording
+    try:
+        results = trainer.train()
+    finally:
+        DPGuidedMPPIPlanner.forward = original
     assert results["env_steps"] == 40 and results["updates"] == 20
+    assert (2,) in batches and batches.count((2,)) >= 20  # 40 frames = 20 batched calls
+    assert trainer.buffer.online_buffer is not None
 
 
 def _untagged_values(text: str) -> list[str]:

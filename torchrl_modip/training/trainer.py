@@ -12,7 +12,7 @@ Stages, in order, each resumable from a checkpoint taken inside it:
    later move under it. The two stages also time separately, as the paper's Table 4 reports.
 3. ``bc_eval``: the cloned DP is frozen (the BC baseline and Eq. (5)'s regulariser) and
    evaluated alone, with the planner evaluated at the same point (env step 0).
-4. ``online``: a TorchRL ``Collector`` (``MultiSyncCollector`` for several envs) runs the
+4. ``online``: a TorchRL ``Collector`` (over a ``SerialEnv`` for several envs) runs the
    planner; each batch enters the online part of the :class:`OfflineOnlineBuffer`, then
    ``updates_per_step`` x batch-size updates follow on ``beta(t)``-mixed minibatches: the
    model loss, and the DP distillation of the planner's chunks with the frozen-BC regulariser
@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch.nn.utils import clip_grad_norm_
-from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import EnvBase, RewardSum, Transform
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase, RewardSum, SerialEnv, Transform
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
@@ -92,7 +92,7 @@ class TrainState:
 
 
 def _make_collect_env(task: TaskConfig, seed: int, primer: Transform) -> EnvBase:
-    """Module-level env factory (picklable for ``MultiSyncCollector`` workers); ``RewardSum``
+    """Module-level env factory (picklable for multi-process collectors); ``RewardSum``
     reports the return of each training episode."""
     env = make_task_env(task, seed=seed, primer=primer)
     env.append_transform(RewardSum())
@@ -309,7 +309,7 @@ class MODIPTrainer:
         if remaining <= 0:
             return
         collector, planner = self._make_collector()
-        timing = _PlanTimer(planner) if cfg.online.num_envs == 1 else None
+        timing = _PlanTimer(planner)
         logs: dict[str, list] = defaultdict(list)
         bar = tqdm(
             total=cfg.online.total_steps,
@@ -333,8 +333,9 @@ class MODIPTrainer:
                 state.env_steps += frames
                 bar.update(frames)
                 logs["time/env_steps_per_s"].append(frames / max(collect_s, 1e-9))
-                if timing is not None:
-                    logs["time/planning_ms_per_step"].append(timing.pop_ms_per_call())
+                logs["time/planning_ms_per_step"].append(
+                    timing.pop_ms_per_call() / cfg.online.num_envs
+                )
                 self._log_episodes(batch, logs)
 
                 state.update_credit += cfg.online.updates_per_step * frames
@@ -349,9 +350,6 @@ class MODIPTrainer:
                         logs["time/updates_per_s"].append(
                             n_updates / (time.perf_counter() - update_start)
                         )
-                if cfg.online.num_envs > 1:
-                    collector.update_policy_weights_()
-
                 if state.env_steps >= next_log or state.env_steps >= cfg.online.total_steps:
                     self._log("train", _mean(logs), state.env_steps)
                     logs.clear()
@@ -371,8 +369,7 @@ class MODIPTrainer:
         finally:
             bar.close()
             collector.shutdown()
-            if timing is not None:
-                timing.remove()
+            timing.remove()
 
     # ------------------------------------------------------------------ updates
     def _model_update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -497,11 +494,10 @@ class MODIPTrainer:
             # The primer already resets the warm start; no InitTracker needed.
             auto_register_policy_transforms=False,
         )
-        if cfg.online.num_envs == 1:
-            collector = Collector(env_fns[0], planner, **kwargs)
-        else:
-            collector = MultiSyncCollector(env_fns, planner, **kwargs)
-        return collector, planner
+        # Several envs step in this process and the planner plans for all of them in one batched
+        # call (one set of matmuls over N x samples rows, not N planners in N processes).
+        env = env_fns[0] if len(env_fns) == 1 else SerialEnv(len(env_fns), env_fns)
+        return Collector(env, planner, **kwargs), planner
 
     def _log(self, prefix: str, metrics: dict[str, float], step: int) -> None:
         if self.logger is None:
