@@ -1,0 +1,351 @@
+"""The comparison grid: BC, MODIP (planner and policy only), MLP prior and RLPD x seeds, one task.
+
+    python benchmarks/compare.py grid=<grid.yaml> [key=value ...]
+    python benchmarks/compare.py task=hopper dataset=local/hopper/medium-v0 seeds=[0,1,2] \\
+        total_steps=20000 eval_every=5000 grid_dir=runs/compare/hopper-medium
+    python benchmarks/compare.py grid=<grid.yaml> mode=report      # redraw from finished runs
+
+Keys (``GridConfig``; a ``grid=`` YAML file gives them as a mapping, ``key=value`` arguments
+override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset``,
+``dataset_kind``, ``dataset_root`` (default: the task's own data and loader), ``seeds``,
+``methods`` (any of ``modip``, ``prior_mlp``, ``rlpd``), ``total_steps`` (the online env-step
+budget of every method: MODIP's ``online.total_steps``, RLPD's ``total_steps``), ``eval_every``,
+``eval_episodes``, ``max_episode_steps`` (default: the task's), ``modip`` and ``rlpd`` (lists of
+extra ``key=value`` arguments for those entry points, e.g. ``[preset=quick]``, ``[utd=5]``),
+``grid_dir`` and ``mode`` (``run`` or ``report``).
+
+Why here and not in the package: it drives ``examples/modip_d4rl.py``, which is not installed
+with the library, and it is an experiment, not a part to compose.
+
+What it does: each (method, seed) is one subprocess with its own run directory
+``<grid_dir>/<method>-s<seed>`` (output in its ``grid.log``): ``modip`` is one run of
+``examples/modip_d4rl.py`` and gives BC (the pretrained DP), the MODIP planner and the
+fine-tuned DP alone; ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP
+prior, paper Table 2), reported by its planner; ``rlpd`` is ``python -m
+torchrl_modip.baselines.rlpd``. Every method gets the same data (never downloaded, never a
+recorded fallback), budget, episode length and evaluation (``eval_episodes`` deterministic
+episodes, reset seeds ``seed + 10000 + i``). A run is finished when its ``results.json`` has an
+evaluation at ``total_steps``; a rerun of the grid skips finished runs and resumes the others
+from their checkpoints. Then, from the finished runs, it writes ``<grid_dir>/table.md`` (mean ±
+sample std over seeds of the final metric per method, BC included), ``<grid_dir>/<task>.png``
+(metric vs env steps, a band of ± one std over seeds per method, BC as a horizontal line) and
+``<grid_dir>/summary.json``. Exit status: 0 when every run finished, 1 when some did not (the
+table then says which are missing), 2 on a bad argument.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from torchrl_modip.baselines.rlpd import default_task
+
+ROOT = Path(__file__).resolve().parent.parent
+MODIP_SCRIPT = ROOT / "examples" / "modip_d4rl.py"
+
+
+@dataclass(frozen=True)
+class Method:
+    """How a method runs (``entry``: ``modip`` or ``rlpd``, MODIP's ``ablation``) and which of
+    its ``results.json`` history keys are reported, under which label."""
+
+    entry: str
+    ablation: str | None
+    curves: tuple[tuple[str, str], ...]
+
+
+METHODS = {
+    "modip": Method(
+        "modip", "none", (("MODIP (planner)", "planner"), ("MODIP (policy only)", "policy"))
+    ),
+    "prior_mlp": Method("modip", "prior_mlp", (("MLP prior (planner)", "planner"),)),
+    "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
+}
+BC_LABEL = "BC (pretrained DP)"
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    """One task's grid (see the module docstring for each key)."""
+
+    task: str = "hopper"
+    dataset: str | None = None
+    dataset_kind: str | None = None
+    dataset_root: str | None = None
+    seeds: tuple[int, ...] = (0, 1, 2)
+    methods: tuple[str, ...] = tuple(METHODS)
+    total_steps: int = 20_000
+    eval_every: int = 5_000
+    eval_episodes: int = 10
+    max_episode_steps: int | None = None
+    modip: tuple[str, ...] = ()
+    rlpd: tuple[str, ...] = ()
+    grid_dir: str = "runs/compare"
+    mode: str = "run"
+
+    def check(self) -> None:
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown:
+            raise ValueError(f"unknown methods {unknown} (known: {list(METHODS)})")
+        if self.mode not in ("run", "report"):
+            raise ValueError(f"mode must be run or report, got {self.mode!r}")
+        if not self.seeds:
+            raise ValueError("seeds is empty")
+        counts = {"total_steps": self.total_steps, "eval_every": self.eval_every}
+        counts.update(eval_episodes=self.eval_episodes, max_episode_steps=self.max_episode_steps)
+        for name, value in {**counts, **{f"seed {s!r}": s for s in self.seeds}}.items():
+            if not isinstance(value, int) or isinstance(value, bool):
+                raise ValueError(f"{name} must be an integer, got {value!r}")
+
+    def run_dir(self, method: str, seed: int) -> Path:
+        return Path(self.grid_dir) / f"{method}-s{seed}"
+
+
+def parse_grid(argv: Sequence[str]) -> GridConfig:
+    """``grid=<yaml>`` then ``key=value`` overrides -> a checked ``GridConfig``; ValueError
+    names an unknown key or a bad value."""
+    known = {f.name for f in fields(GridConfig)}
+    values: dict = {}
+    for arg in argv:
+        key, sep, text = arg.partition("=")
+        if not sep:
+            raise ValueError(f"expected key=value, got {arg!r}")
+        if key == "grid":
+            loaded = yaml.safe_load(Path(text).read_text()) or {}
+            if not isinstance(loaded, dict):
+                raise ValueError(f"{text}: expected a mapping of grid keys")
+            values.update(loaded)
+        else:
+            values[key] = yaml.safe_load(text)
+    bad = sorted(set(values) - known)
+    if bad:
+        raise ValueError(f"unknown grid keys {bad} (keys: {sorted(known)})")
+    for key in ("seeds", "methods", "modip", "rlpd"):
+        if key in values:
+            value = values[key]
+            values[key] = tuple(value) if isinstance(value, list) else (value,)
+    cfg = GridConfig(**values)
+    task = default_task(
+        cfg.task,
+        dataset=cfg.dataset,
+        dataset_kind=cfg.dataset_kind,
+        dataset_root=cfg.dataset_root,
+        max_episode_steps=cfg.max_episode_steps,
+    )
+    cfg = replace(
+        cfg,
+        dataset=task.dataset,
+        dataset_kind=task.dataset_kind,
+        max_episode_steps=task.max_episode_steps,
+    )
+    cfg.check()
+    return cfg
+
+
+def command(cfg: GridConfig, method: str, seed: int) -> list[str]:
+    """The subprocess command of one run, resuming it where its checkpoint allows."""
+    run_dir, spec = cfg.run_dir(method, seed), METHODS[method]
+    if spec.entry == "rlpd":
+        root = [f"dataset_root={cfg.dataset_root}"] if cfg.dataset_root else []
+        return [
+            sys.executable,
+            "-m",
+            "torchrl_modip.baselines.rlpd",
+            f"task={cfg.task}",
+            f"dataset={cfg.dataset}",
+            f"dataset_kind={cfg.dataset_kind}",
+            *root,
+            f"max_episode_steps={cfg.max_episode_steps}",
+            f"seed={seed}",
+            f"run_dir={run_dir}",
+            f"total_steps={cfg.total_steps}",
+            f"eval_every={cfg.eval_every}",
+            f"eval_episodes={cfg.eval_episodes}",
+            "progress=false",
+            *cfg.rlpd,
+            "resume=true",  # a fresh start when there is no checkpoint yet
+        ]
+    root = [f"task.dataset_root={cfg.dataset_root}"] if cfg.dataset_root else []
+    # MODIP refuses resume=true without a checkpoint; with one it keeps the checkpoint's config.
+    resume = (run_dir / "checkpoints" / "last.pt").is_file()
+    return [
+        sys.executable,
+        str(MODIP_SCRIPT),
+        f"task={cfg.task}",
+        f"task.dataset={cfg.dataset}",
+        f"task.dataset_kind={cfg.dataset_kind}",
+        *root,
+        "task.download=false",
+        "task.make_if_missing=false",
+        f"task.max_episode_steps={cfg.max_episode_steps}",
+        f"ablation={spec.ablation}",
+        f"seed={seed}",
+        f"run_dir={run_dir}",
+        f"online.total_steps={cfg.total_steps}",
+        f"eval.every={cfg.eval_every}",
+        f"eval.episodes={cfg.eval_episodes}",
+        "progress=false",
+        *cfg.modip,
+        f"resume={str(resume).lower()}",
+    ]
+
+
+def read_results(cfg: GridConfig, method: str, seed: int) -> dict | None:
+    """The run's ``results.json`` when the run is finished (an evaluation at ``total_steps``)."""
+    path = cfg.run_dir(method, seed) / "results.json"
+    if not path.is_file():
+        return None
+    results = json.loads(path.read_text())
+    history = results.get("history") or []
+    return results if history and history[-1]["env_steps"] >= cfg.total_steps else None
+
+
+def run_grid(cfg: GridConfig) -> list[str]:
+    """Run every unfinished (method, seed) in turn; returns the ones that failed."""
+    failed = []
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            name = f"{method}-s{seed}"
+            if read_results(cfg, method, seed) is not None:
+                print(f"compare: {name} finished, skipped")
+                continue
+            run_dir = cfg.run_dir(method, seed)
+            run_dir.mkdir(parents=True, exist_ok=True)
+            print(f"compare: {name} running (output: {run_dir / 'grid.log'})", flush=True)
+            with open(run_dir / "grid.log", "a") as log:
+                proc = subprocess.run(
+                    command(cfg, method, seed), stdout=log, stderr=subprocess.STDOUT
+                )
+            if proc.returncode or read_results(cfg, method, seed) is None:
+                print(f"compare: {name} failed (exit {proc.returncode}), see its grid.log")
+                failed.append(name)
+    return failed
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
+def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
+    """``(finals, curves, missing)`` over the finished runs: per label the final metric of each
+    seed, per label ``{env_steps: [metric per seed]}``; ``missing`` names unfinished runs."""
+    finals: dict[str, list[float]] = {}
+    curves: dict[str, dict[int, list[float]]] = {}
+    wall: dict[str, list[float]] = {}
+    missing = []
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            results = read_results(cfg, method, seed)
+            if results is None:
+                missing.append(f"{method}-s{seed}")
+                continue
+            if method == "modip":
+                finals.setdefault(BC_LABEL, []).append(results["bc"]["metric"])
+            for label, key in METHODS[method].curves:
+                finals.setdefault(label, []).append(results["history"][-1][key])
+                wall.setdefault(label, []).append(results["wall_time_s"])
+                points = curves.setdefault(label, {})
+                for entry in results["history"]:
+                    if key in entry:
+                        points.setdefault(entry["env_steps"], []).append(entry[key])
+    return {"finals": finals, "wall_time_s": wall}, curves, missing
+
+
+def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) -> Path:
+    """``table.md``: mean ± sample std over seeds of each method's final metric."""
+    lines = [
+        f"{cfg.task} on `{cfg.dataset}`, {cfg.total_steps} online env steps, "
+        f"{cfg.eval_episodes} evaluation episodes per seed",
+        "",
+        f"| method | final {metric} (mean ± std) | seeds | wall time per run (min) |",
+        "|---|---|---|---|",
+    ]
+    for label, values in rows["finals"].items():
+        mean, std = _mean_std(values)
+        wall = rows["wall_time_s"].get(label)
+        wall_text = f"{np.mean(wall) / 60:.1f}" if wall else "—"
+        lines.append(f"| {label} | {mean:.3f} ± {std:.3f} | {len(values)} | {wall_text} |")
+    if missing:
+        lines += ["", f"Not finished (left out): {', '.join(missing)}"]
+    path = Path(cfg.grid_dir) / "table.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def plot_grid(cfg: GridConfig, rows: dict, curves: dict, metric: str) -> Path:
+    """``<task>.png``: each method's mean over seeds vs env steps with a ± std band (at the
+    evaluation points every finished seed has), BC's mean as a horizontal line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for label, points in curves.items():
+        seeds = len(rows["finals"][label])
+        steps = sorted(s for s, values in points.items() if len(values) == seeds)
+        stats = np.array([_mean_std(points[s]) for s in steps])
+        (line,) = ax.plot(steps, stats[:, 0], marker="o", label=label)
+        ax.fill_between(
+            steps,
+            stats[:, 0] - stats[:, 1],
+            stats[:, 0] + stats[:, 1],
+            alpha=0.2,
+            color=line.get_color(),
+        )
+    if BC_LABEL in rows["finals"]:
+        bc = float(np.mean(rows["finals"][BC_LABEL]))
+        ax.axhline(bc, color="gray", linestyle="--", label=BC_LABEL)
+    ax.set_title(f"{cfg.task} ({cfg.dataset})")
+    ax.set_xlabel("online env steps")
+    ax.set_ylabel(metric)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(cfg.grid_dir) / f"{cfg.task}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def report(cfg: GridConfig) -> list[str]:
+    """Table, figure and ``summary.json`` from the finished runs; returns the missing ones."""
+    rows, curves, missing = collect_rows(cfg)
+    Path(cfg.grid_dir).mkdir(parents=True, exist_ok=True)
+    metric = "success_rate" if default_task(cfg.task).sparse else "return"
+    table = write_table(cfg, rows, missing, metric)
+    summary = {"grid": {k: getattr(cfg, k) for k in (f.name for f in fields(cfg))}, **rows}
+    (Path(cfg.grid_dir) / "summary.json").write_text(json.dumps(summary, indent=2))
+    if curves:
+        print(f"compare: figure {plot_grid(cfg, rows, curves, metric)}")
+    print(table.read_text(), end="")
+    print(f"compare: table {table}")
+    return missing
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(arg in ("-h", "--help", "help") for arg in argv):
+        print(__doc__)
+        return 0
+    try:
+        cfg = parse_grid(argv)
+    except (ValueError, TypeError, OSError, yaml.YAMLError) as err:
+        print(f"compare: error: {err}", file=sys.stderr)
+        return 2
+    os.makedirs(cfg.grid_dir, exist_ok=True)
+    failed = run_grid(cfg) if cfg.mode == "run" else []
+    missing = report(cfg)
+    return 1 if failed or missing else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

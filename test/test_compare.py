@@ -1,0 +1,175 @@
+"""RLPD (``torchrl_modip.baselines.rlpd``: symmetric batches, LayerNorm ensemble with subset-min
+targets, end to end with resume) and the comparison grid (``benchmarks/compare.py``) at smoke
+size, on a hopper dataset recorded in the test."""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from tensordict import TensorDict
+from torch import nn
+
+from torchrl_modip.baselines import make_replay_buffer, rlpd
+from torchrl_modip.collect import collect
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import compare  # noqa: E402
+from test_training import TINY  # noqa: E402
+
+DATASET = "test/hopper/random-v0"
+# RLPD shrunk to seconds: tiny nets and batches, UTD 1, 20-step episodes.
+RLPD_TINY = [
+    "hidden=[16,16]",
+    "batch_size=8",
+    "utd=1",
+    "warmup=50",
+    "num_qvalue_nets=3",
+    "eval_episodes=1",
+    "max_episode_steps=20",
+    "progress=false",
+]
+# test_training.TINY's MODIP sizes; budget, evaluation and episode length are the grid's.
+GRID_KEYS = ("online.total_steps", "eval.every", "eval.episodes", "task.max_episode_steps")
+MODIP_TINY = ["preset=smoke"] + [o for o in TINY if not o.startswith(GRID_KEYS + ("progress",))]
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def minari_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("minari")
+    collect("hopper", DATASET, 6, root=root, seed=0)
+    return root
+
+
+def _transitions(n: int, value: float, obs_dim: int = 3) -> TensorDict:
+    obs = torch.full((n, obs_dim), value)
+    flag = torch.zeros(n, 1, dtype=torch.bool)
+    next_ = {"observation": obs, "reward": torch.zeros(n, 1)}
+    next_.update(terminated=flag, truncated=flag, done=flag)
+    return TensorDict(observation=obs, action=torch.zeros(n, 1), next=next_, batch_size=[n])
+
+
+def test_symmetric_batches_are_half_offline_half_online():
+    utd, batch = 3, 10
+    offline = rlpd.make_offline_buffer(_transitions(50, 0.0), utd * batch // 2)
+    online = make_replay_buffer(50, utd * batch // 2)
+    online.extend(_transitions(7, 1.0))
+    batches = rlpd.sample_symmetric(offline, online, utd, batch)
+    assert batches.shape == (utd, batch)
+    is_online = batches["observation"][..., 0]
+    assert is_online.sum(-1).tolist() == [batch / 2] * utd
+
+
+def test_ensemble_size_layer_norm_and_subset_min_target():
+    torch.manual_seed(0)
+    config = rlpd.RLPDConfig(hidden=(8, 8), num_qvalue_nets=7, num_min_q=2, backup_entropy=False)
+    agent = rlpd.RLPDAgent(3, 1, config, sparse=False)
+    loss = agent.loss
+    assert loss.qvalue_network_params.batch_size == torch.Size([7])
+    norms = [m for m in loss.qvalue_network.modules() if isinstance(m, nn.LayerNorm)]
+    assert len(norms) == 2 and not any(isinstance(m, nn.LayerNorm) for m in agent.actor.modules())
+    assert loss.target_entropy == -0.5  # RLPD: -action_dim / 2
+    # Target net i outputs the constant i: a min over all nets would always give 0.
+    target = loss.target_qvalue_network_params
+    for key, value in target.items(True, True):
+        value.data.zero_()
+        if key[-1] == "bias" and value.shape[-1] == 1:
+            value.data.copy_(torch.arange(7.0).reshape(7, 1))
+    batch = _transitions(4, 0.5)
+    draws = [loss._compute_target_v2(batch)[0].item() / config.gamma for _ in range(300)]
+    assert set(round(d) for d in draws) <= set(range(6)) and len(set(draws)) > 2
+    # min of 2 of 7 without replacement: P(min = k) = (6 - k) / 21, E = 35 / 21 (sd 1.49)
+    assert abs(sum(draws) / len(draws) - 5 / 3) < 0.25
+    out = agent.update(rlpd.sample_symmetric(*[_buffer(v) for v in (0.0, 1.0)], 2, 8))
+    assert set(out.keys()) == {"loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"}
+
+
+def _buffer(value: float):
+    buffer = make_replay_buffer(20, 8)
+    buffer.extend(_transitions(20, value))
+    return buffer
+
+
+def _log_steps(run_dir: Path) -> list[int]:
+    with open(run_dir / "log.csv", newline="") as f:
+        return [int(row["env_steps"]) for row in csv.DictReader(f)]
+
+
+def test_rlpd_runs_writes_results_and_resumes(minari_root, tmp_path):
+    run_dir = tmp_path / "rlpd"
+    args = ["task=hopper", f"dataset={DATASET}", f"dataset_root={minari_root}", *RLPD_TINY]
+    args += [f"run_dir={run_dir}", "eval_every=100", "seed=3"]
+    assert rlpd.main(args + ["total_steps=200"]) == 0
+    results = json.loads((run_dir / "results.json").read_text())
+    assert (results["method"], results["task"], results["seed"]) == ("rlpd", "hopper", 3)
+    assert (
+        results["metric"] == "return"
+        and results["final"]["metric"] == results["final"]["return_mean"]
+    )
+    assert [h["env_steps"] for h in results["history"]] == [0, 100, 200]
+    assert results["updates"] == 200 - 50  # UTD 1 after the warm-up
+    assert rlpd.main(args + ["total_steps=200"]) == 2  # an existing run needs resume=true
+    # Rows a killed process wrote after its last checkpoint are dropped on resume.
+    with open(run_dir / "log.csv", "a") as f:
+        f.write("250,0,0,0,0,0,0,0,,,,,,\n")
+    assert rlpd.main(args + ["total_steps=300", "resume=true"]) == 0
+    results = json.loads((run_dir / "results.json").read_text())
+    assert [h["env_steps"] for h in results["history"]] == [0, 100, 200, 300]
+    assert results["updates"] == 300 - 50 and results["env_steps"] == 300
+    assert _log_steps(run_dir) == [0, 100, 200, 300]
+    assert rlpd.main(args + ["total_steps=300", "resume=true"]) == 0  # nothing left to do
+
+
+def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
+    grid = {
+        "task": "hopper",
+        "dataset": DATASET,
+        "dataset_root": str(minari_root),
+        "seeds": [0],
+        "total_steps": 40,
+        "eval_every": 20,
+        "eval_episodes": 1,
+        "max_episode_steps": 20,
+        "modip": MODIP_TINY,
+        "rlpd": ["hidden=[16,16]", "batch_size=8", "utd=1", "warmup=20", "num_qvalue_nets=3"],
+        "grid_dir": str(tmp_path / "grid"),
+    }
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump(grid))
+    assert compare.main([f"grid={path}"]) == 0
+    table = (tmp_path / "grid" / "table.md").read_text()
+    labels = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
+    expected = [compare.BC_LABEL, "MODIP (planner)", "MODIP (policy only)"]
+    assert labels[1:] == expected + ["MLP prior (planner)", "RLPD"]
+    assert (tmp_path / "grid" / "hopper.png").stat().st_size > 0
+    summary = json.loads((tmp_path / "grid" / "summary.json").read_text())
+    assert all(len(v) == 1 for v in summary["finals"].values())
+    # A rerun skips every finished run; report mode only redraws.
+    runs = sorted(p.name for p in (tmp_path / "grid").iterdir() if p.is_dir())
+    assert runs == ["modip-s0", "prior_mlp-s0", "rlpd-s0"]
+    mtimes = {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
+    assert compare.main([f"grid={path}"]) == 0
+    assert compare.main([f"grid={path}", "mode=report", "seeds=[0,1]"]) == 1  # s1 missing
+    assert "Not finished (left out): modip-s1" in (tmp_path / "grid" / "table.md").read_text()
+    assert mtimes == {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
+
+
+def test_grid_rejects_unknown_keys_and_methods(capsys):
+    assert compare.main(["nope=1"]) == 2
+    assert compare.main(["methods=[modip,sac]"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "nope" in err[0] and "sac" in err[1]
