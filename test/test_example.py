@@ -110,7 +110,8 @@ def _csv_steps(run_dir: Path, name: str) -> list[int]:
     return [int(line.split(",")[0]) for line in path.read_text().splitlines()]
 
 
-def test_resume_after_sigkill(minari_root, tmp_path):
+@pytest.mark.parametrize("collector", ["sync", "async"])
+def test_resume_after_sigkill(minari_root, tmp_path, collector):
     run_dir = tmp_path / "run"
     cmd = [
         sys.executable,
@@ -118,6 +119,7 @@ def test_resume_after_sigkill(minari_root, tmp_path):
         *TINY,
         *data_args(minari_root),
         f"run_dir={run_dir}",
+        f"online.collector={collector}",
         "online.total_steps=300",
         "online.frames_per_batch=20",
         "checkpoint_every=60",

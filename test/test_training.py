@@ -3,6 +3,7 @@ kitchen envs, datasets recorded in the test), every ablation switch, and load_po
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 from pathlib import Path
@@ -30,6 +31,9 @@ from torchrl_modip.training import (
     save_checkpoint,
 )
 from torchrl_modip.training import checkpoint as checkpoint_mod
+from torchrl_modip.training.agent import MODIPAgent
+from torchrl_modip.training.collection import OnlineCollector
+from torchrl_modip.training.trainer import _make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 # Shrinks the smoke preset further so each run takes seconds on one thread.
@@ -420,3 +424,33 @@ def test_auto_precision_follows_the_machine(monkeypatch):
     monkeypatch.setattr("shutil.which", lambda name: None)
     dtype, compiled, note = resolve_precision("auto", "auto", "cpu")
     assert (dtype, compiled) == (None, False) and "compiler" in note
+
+
+def test_async_collector_acts_with_the_learners_new_weights():
+    """online.collector=async: the worker's planner receives the weights after every update
+    round; each collected step carries the version of the weights that planned it."""
+    cfg = compose_cfg("preset=smoke", *TINY)
+    agent = MODIPAgent(cfg, obs_dim=11, action_dim=3)
+    planner = agent.planner(cfg.planner)
+    primer = planner.make_primer()
+    env_fns = [functools.partial(_make_collect_env, cfg.task, 0, primer)]
+    collector = OnlineCollector(
+        "async",
+        env_fns,
+        planner,
+        frames_per_batch=10,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
+    versions = []
+    try:
+        for i, batch in enumerate(collector):
+            versions.append(batch["policy_version"].unique().tolist())
+            collector.sync(i + 1)  # as the trainer does after each update round
+            if i == 5:
+                break
+    finally:
+        collector.shutdown()
+    # every batch after the first two was planned with weights sent after an update round
+    assert versions[0] == [0] and all(max(v) >= i - 1 for i, v in enumerate(versions)), versions
+    assert OnlineCollector.staleness(batch, 6) == 6 - batch["policy_version"].double().mean()

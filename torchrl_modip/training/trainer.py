@@ -42,8 +42,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch.nn.utils import clip_grad_norm_
-from torchrl.collectors import Collector
-from torchrl.envs import EnvBase, RewardSum, SerialEnv, Transform
+from torchrl.envs import EnvBase, RewardSum, Transform
 from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
@@ -57,6 +56,7 @@ from torchrl_modip.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import TaskConfig, TrainConfig
 from torchrl_modip.training.datasets import load_task_dataset, make_task_env
 from torchrl_modip.training.evaluation import EvalResult, evaluate
@@ -309,7 +309,8 @@ class MODIPTrainer:
         if remaining <= 0:
             return
         collector, planner = self._make_collector()
-        timing = _PlanTimer(planner)
+        timing = _PlanTimer(planner)  # sees the in-process planner only (sync collection)
+        collector.sync(state.updates)
         logs: dict[str, list] = defaultdict(list)
         bar = tqdm(
             total=cfg.online.total_steps,
@@ -333,9 +334,11 @@ class MODIPTrainer:
                 state.env_steps += frames
                 bar.update(frames)
                 logs["time/env_steps_per_s"].append(frames / max(collect_s, 1e-9))
-                logs["time/planning_ms_per_step"].append(
-                    timing.pop_ms_per_call() / cfg.online.num_envs
-                )
+                logs["staleness_updates"].append(collector.staleness(batch, state.updates))
+                if collector.kind == "sync":
+                    logs["time/planning_ms_per_step"].append(
+                        timing.pop_ms_per_call() / cfg.online.num_envs
+                    )
                 self._log_episodes(batch, logs)
 
                 state.update_credit += cfg.online.updates_per_step * frames
@@ -350,6 +353,7 @@ class MODIPTrainer:
                         logs["time/updates_per_s"].append(
                             n_updates / (time.perf_counter() - update_start)
                         )
+                collector.sync(state.updates)
                 if state.env_steps >= next_log or state.env_steps >= cfg.online.total_steps:
                     self._log("train", _mean(logs), state.env_steps)
                     logs.clear()
@@ -494,10 +498,7 @@ class MODIPTrainer:
             # The primer already resets the warm start; no InitTracker needed.
             auto_register_policy_transforms=False,
         )
-        # Several envs step in this process and the planner plans for all of them in one batched
-        # call (one set of matmuls over N x samples rows, not N planners in N processes).
-        env = env_fns[0] if len(env_fns) == 1 else SerialEnv(len(env_fns), env_fns)
-        return Collector(env, planner, **kwargs), planner
+        return OnlineCollector(cfg.online.collector, env_fns, planner, **kwargs), planner
 
     def _log(self, prefix: str, metrics: dict[str, float], step: int) -> None:
         if self.logger is None:
