@@ -102,6 +102,7 @@ USAGE = (
     "[hidden=[256,256]] [batch_size=256] [num_qvalue_nets=10] [num_min_q=2] "
     "[backup_entropy=true|false] [resume=false] [progress=true] [threads=1]"
 )
+DATASET_KINDS = ("minari", "d4rl_hdf5", "robomimic_hdf5")  # the loaders of torchrl_modip.data
 LOG_FIELDS = (
     "env_steps",
     "updates",
@@ -252,7 +253,7 @@ class RLPDAgent:
             self._step(loss_q, "qvalue")
             self.target_update.step()
             critic_losses.append(loss_q.detach())
-        loss_actor, meta = self.loss.actor_loss(batch)
+        loss_actor, meta = self.loss.actor_loss(batches[-1])
         loss_alpha = self.loss.alpha_loss(meta["log_prob"]).mean()
         self._step(loss_actor + loss_alpha, "actor", "alpha")
         return TensorDict(
@@ -315,6 +316,10 @@ def default_task(task: str, **overrides) -> TaskConfig:
     """The task's ``TaskConfig`` (its default dataset, loader, episode length and evaluation
     episodes) with ``overrides``; never downloads, never records a fallback dataset."""
     info = task_info(task)
+    if overrides.get("dataset_kind") not in (None, *DATASET_KINDS):
+        raise ValueError(
+            f"dataset_kind must be one of {DATASET_KINDS}, got {overrides['dataset_kind']!r}"
+        )
     kind = "robomimic_hdf5" if info.dataset_kind == "robomimic" else info.dataset_kind
     base = TaskConfig(
         name=task,
@@ -542,7 +547,6 @@ def parse_args(argv: Sequence[str]) -> dict[str, object]:
     if "hidden" in config:
         config["hidden"] = tuple(config["hidden"])
     kwargs["config"] = RLPDConfig(**config)
-    kwargs["config"].check()
     return {"task": task, **kwargs}
 
 
