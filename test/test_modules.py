@@ -213,3 +213,12 @@ def test_diffusion_covers_both_modes_gaussian_collapses():
     samples = _fit(gp)
     assert gp.deterministic_chunks(torch.ones(1, 1)).abs().item() < 0.3  # mode between the two
     assert (samples.abs() < 0.4).float().mean() > 0.2  # and a lot of mass in the gap
+
+
+def test_world_model_and_critic_name_a_missing_key():
+    world_model = LatentWorldModel(5, 2, latent_dim=10, enc_dim=8, mlp_dim=8)
+    critic = Critic(10, 2, mlp_dim=8)
+    with pytest.raises(KeyError, match=r"'observation'.*keys: obs\b.*in_keys"):
+        world_model(TensorDict(obs=torch.randn(3, 5), batch_size=[3]))
+    with pytest.raises(KeyError, match=r"'action'.*keys: latent.*in_keys"):
+        critic(TensorDict(latent=torch.randn(3, 10), batch_size=[3]))

@@ -18,6 +18,7 @@ from torch import distributions as D
 from torchrl.data import Bounded, Composite
 from torchrl.modules import ProbabilisticActor
 
+from torchrl_modip.keys import require_key
 from torchrl_modip.modules.diffusion import DiffusionChunkPolicy
 from torchrl_modip.modules.gaussian import GaussianChunkPolicy
 
@@ -103,14 +104,13 @@ class _ConditionReader(TensorDictModule):
     """
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
-        key = self.in_keys[0]
-        if tensordict.get(key, None) is None:
-            present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
-            raise KeyError(
-                f"The actor reads its condition from {key!r}, which the input does not have "
-                f"(keys: {', '.join(present)}). Build it with in_key=<key> "
-                f"(make_diffusion_actor, make_gaussian_actor, make_chunk_actor)."
-            )
+        require_key(
+            tensordict,
+            self.in_keys[0],
+            "The actor reads its condition",
+            "Build it with in_key=<key> (make_diffusion_actor, make_gaussian_actor, "
+            "make_chunk_actor).",
+        )
         return super().forward(tensordict, *args, **kwargs)
 
 

@@ -7,6 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
+from torchrl_modip.keys import require_key
 from torchrl_modip.nn import mlp, zero_init_
 
 __all__ = ["Critic"]
@@ -78,7 +79,10 @@ class Critic(TensorDictModuleBase):
         return v.min(0).values if self.value_reduce == "min" else v.mean(0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z, a = (tensordict.get(k) for k in self.in_keys)
+        z, a = (
+            require_key(tensordict, k, "Critic reads its input", "Set critic.in_keys.")
+            for k in self.in_keys
+        )
         tensordict.set(self.out_keys[0], self.q(z, a))
         tensordict.set(self.out_keys[1], self.value(z))
         return tensordict

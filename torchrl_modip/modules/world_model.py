@@ -7,6 +7,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 
+from torchrl_modip.keys import require_key
 from torchrl_modip.nn import SimNorm, mlp, zero_init_
 
 __all__ = ["LatentWorldModel"]
@@ -87,5 +88,11 @@ class LatentWorldModel(TensorDictModuleBase):
         return self.dynamics(za), self.to_reward(self.reward_head(za))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_keys[0], self.encode(tensordict.get(self.in_keys[0])))
+        obs = require_key(
+            tensordict,
+            self.in_keys[0],
+            "LatentWorldModel reads the observation",
+            "Set world_model.in_keys = [<key>].",
+        )
+        tensordict.set(self.out_keys[0], self.encode(obs))
         return tensordict

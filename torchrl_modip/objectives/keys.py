@@ -1,4 +1,4 @@
-"""Reading a loss's input keys with an error that says which key is missing and how to set it."""
+"""Reading a loss's input keys (``tensor_keys``) with :func:`torchrl_modip.keys.require_key`."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.objectives import LossModule
 
+from torchrl_modip.keys import require_key
+
 
 def read_key(
     loss: LossModule, tensordict: TensorDictBase, field: str, *, under: str | None = None
@@ -14,16 +16,13 @@ def read_key(
     """``tensordict[loss.tensor_keys.<field>]`` (under ``"next"`` if ``under="next"``).
 
     A missing key raises a ``KeyError`` naming the key, the keys present and the ``set_keys``
-    call that points the loss at another key, instead of failing later on ``None``.
+    call that points the loss at another key.
     """
     key: NestedKey = getattr(loss.tensor_keys, field)
     full_key = key if under is None else (under, *((key,) if isinstance(key, str) else key))
-    value = tensordict.get(full_key, None)
-    if value is None:
-        present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
-        raise KeyError(
-            f"{type(loss).__name__} reads {field} from key {full_key!r}, which the input does not "
-            f"have (keys: {', '.join(present)}). Write it upstream, or point the loss at your key "
-            f"with loss.set_keys({field}=<key>)."
-        )
-    return value
+    return require_key(
+        tensordict,
+        full_key,
+        f"{type(loss).__name__} reads {field}",
+        f"Write it upstream, or point the loss at your key with loss.set_keys({field}=<key>).",
+    )

@@ -28,6 +28,7 @@ from torchrl.data import Composite, TensorSpec, Unbounded
 from torchrl.envs import EnvBase, TensorDictPrimer
 from torchrl.modules.planners import MPCPlannerBase
 
+from torchrl_modip.keys import require_key
 from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.planners.fused import FusedLatentRollout
 
@@ -274,14 +275,13 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
 
     def _plan_tensordict(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         batch, horizon, adim = tensordict.batch_size, self.horizon, self.action_dim
-        obs = tensordict.get(self.observation_key, None)
-        if obs is None:  # the warm start and "is_init" are optional: without them, a cold start
-            present = sorted(str(k) for k in tensordict.keys(include_nested=True, leaves_only=True))
-            raise KeyError(
-                f"{type(self).__name__} reads the observation from {self.observation_key!r}, "
-                f"which the input does not have (keys: {', '.join(present)}). Build the planner "
-                f"with observation_key=<key>."
-            )
+        # the warm start and "is_init" are optional: without them, a cold start
+        obs = require_key(
+            tensordict,
+            self.observation_key,
+            f"{type(self).__name__} reads the observation",
+            "Build the planner with observation_key=<key>.",
+        )
         prev_mean = tensordict.get(self.mean_key, None)
         is_init = tensordict.get("is_init", None)
         action, mean = self.plan(
