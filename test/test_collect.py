@@ -16,6 +16,7 @@ from torchrl_modip.collect import collect, main
 from torchrl_modip.data.errors import DatasetError
 from torchrl_modip.data.loaders import check_dataset_matches_env, load_minari, minari_root
 from torchrl_modip.envs import make_env
+from torchrl_modip.training import TrainConfig, save_checkpoint
 
 
 def test_collect_command_end_to_end(tmp_path):
@@ -96,6 +97,7 @@ def test_checkpoint_policy_carries_state_within_episodes(tmp_path, monkeypatch):
     # A stand-in training package: this tests collect's side of load_policy's contract.
     training = types.ModuleType("torchrl_modip.training")
     training.load_policy = load_policy
+    training.load_checkpoint = lambda path: {"config": {"task": {"name": "hopper"}}}
     monkeypatch.setitem(sys.modules, "torchrl_modip.training", training)
     checkpoint = tmp_path / "agent.pt"
     checkpoint.write_bytes(b"")
@@ -124,6 +126,18 @@ def test_cli_errors_are_one_line_exit_2(args, message, capsys, tmp_path):
     assert main([*args, f"root={tmp_path}"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("collect: error:") and message in err and err.count("\n") == 1
+
+
+def test_checkpoint_of_another_task_is_refused_by_name(tmp_path, capsys):
+    """Walker2d and HalfCheetah have the same shapes (17/6): only the task name tells them apart."""
+    cfg = TrainConfig.from_dict({"task": {"name": "walker2d", "dataset": "x/y-v0"}})
+    checkpoint = tmp_path / "walker2d.pt"
+    save_checkpoint({"config": cfg.to_dict()}, checkpoint)
+    args = ["task=halfcheetah", "dataset_id=test/x-v0", "episodes=1", f"policy={checkpoint}"]
+    assert main([*args, f"root={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    assert "checkpoint of task walker2d, not of task halfcheetah" in err
 
 
 def test_cli_help(capsys):

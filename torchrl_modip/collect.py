@@ -81,11 +81,19 @@ def _load_sac_policy(path: str, env: gym.Env, device: str) -> Callable:
     return deterministic
 
 
+def _check_policy_task(checkpoint: dict, path: str, task: str) -> None:
+    """Refuse a MODIP checkpoint trained on another task, by name: shapes alone fail late (a
+    matmul error) or not at all (HalfCheetah and Walker2d are both 17/6)."""
+    trained_on = checkpoint.get("config", {}).get("task", {}).get("name")
+    if trained_on not in (None, task):  # None: not ours, load_policy says so
+        raise ValueError(f"policy={path} is a checkpoint of task {trained_on}, not of task {task}")
+
+
 def make_behaviour_policy(
-    policy: str, env: gym.Env, *, seed: int = 0, device: str = "cpu"
+    policy: str, env: gym.Env, *, task: str, seed: int = 0, device: str = "cpu"
 ) -> tuple[Policy, Callable[[], None]]:
     """``"random"``, a checkpoint path or ``"sac:<path>"`` -> (act(observation) -> action,
-    start_episode())."""
+    start_episode()); a MODIP checkpoint must have been trained on ``task``."""
     if policy == "random":
         rng, shape = np.random.default_rng(seed), env.action_space.shape
         return (lambda obs: rng.uniform(-1.0, 1.0, shape).astype(np.float32)), (lambda: None)
@@ -97,13 +105,14 @@ def make_behaviour_policy(
     if path != policy:
         actor = _load_sac_policy(path, env, device)
     else:
-        try:
-            from torchrl_modip.training import load_policy  # entry point: imports point downward
+        try:  # entry point: imports point downward
+            from torchrl_modip.training import load_checkpoint, load_policy
         except ImportError as err:
             raise ImportError(
                 f"policy=<checkpoint> needs torchrl_modip.training.load_policy ({err}); "
                 "use policy=random"
             ) from err
+        _check_policy_task(load_checkpoint(policy), policy, task)
         actor = load_policy(policy, device)
     state = TensorDict(device=device)  # what the actor carries between steps of an episode
 
@@ -194,7 +203,7 @@ def collect(
         path = _free_dataset_path(dataset_id, overwrite)
         env = make_gym_env(task)
         _check_action_space(env.action_space, task)
-        act, start_episode = make_behaviour_policy(policy, env, seed=seed, device=device)
+        act, start_episode = make_behaviour_policy(policy, env, task=task, seed=seed, device=device)
         act = with_action_noise(act, action_noise, seed)
         collector = minari.DataCollector(env)
         steps = 0
