@@ -269,9 +269,12 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         return self._plan_tensordict(tensordict)[0]
 
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs) -> TensorDictBase:
-        return self._write_to_tensordict(
-            tensordict, self._plan_tensordict(tensordict), tensordict_out
-        )
+        # Set directly: TensorDictModule's writer passes each tensor through
+        # TensorDict.from_any, which looks pandas up on every call (and imports it once).
+        out = tensordict if tensordict_out is None else tensordict_out
+        for key, value in zip(self.out_keys, self._plan_tensordict(tensordict)):
+            out.set(key, value)
+        return out
 
     def _plan_tensordict(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         batch, horizon, adim = tensordict.batch_size, self.horizon, self.action_dim
