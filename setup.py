@@ -24,5 +24,9 @@ setup(
         "tqdm>=4.60",
         "matplotlib>=3.7",
     ],
-    extras_require={"test": ["pytest>=8", "ruff>=0.6"]},
+    extras_require={
+        "test": ["pytest>=8", "ruff>=0.6"],
+        # TorchRL's TensorboardLogger, MLFlowLogger (SQLite store) and WandbLogger (offline ok)
+        "loggers": ["tensorboard>=2.20,<3", "mlflow>=3.10,<4", "wandb>=0.31,<0.32"],
+    },
 )

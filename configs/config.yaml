@@ -11,7 +11,7 @@ defaults:
 
 seed: 0
 device: cpu              # cpu | cuda | cuda:N
-logger: csv              # csv | tensorboard | wandb | none
+logger: csv              # csv | tensorboard | mlflow | wandb | none
 runs_root: runs          # run directories go to <runs_root>/<task>-<preset>-<ablation>-s<seed>/<time>
 run_dir: null            # explicit run directory (also: which run resume=true continues)
 resume: false            # continue the latest (or run_dir's) run from its last checkpoint
@@ -68,6 +68,7 @@ optim:
   grad_clip: 10.0        # [D]
   sampler: episode       # [TD-MPC2] episode | transition (RLPD): how replay sequences are drawn
   precision: auto        # auto | float32 | bfloat16: autocast of the updates (auto as planner's)
+  max_nonfinite: 10      # [ours] consecutive non-finite updates (each skipped) before the run stops
 
 schedule:                # [C] beta(t) online fraction, lambda(t) BC-regulariser weight; values [D]
   beta0: 0.05

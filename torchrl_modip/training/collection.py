@@ -8,7 +8,8 @@ tagged with the version (online updates done) of the weights that planned it, so
 of the data, in updates behind, is measured, not guessed.
 
 Several envs (``num_envs > 1``) step in one ``SerialEnv`` and are planned for in one batched
-planner call, in either mode.
+planner call, in either mode. Each env is wrapped in :class:`RebuildOnError`, so an env that
+raises mid-episode (in this process or in the worker) is rebuilt and the run goes on.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
 from torchrl.collectors import Collector, MultiAsyncCollector
+from torchrl.data import Unbounded
 from torchrl.envs import EnvBase, SerialEnv
 from torchrl.weight_update import MultiProcessWeightSyncScheme
 
@@ -39,8 +41,58 @@ class PolicyVersion(nn.Module):
         return self.version.expand(action.shape[:-1]).clone()
 
 
+class RebuildOnError(EnvBase):
+    """The env ``make_env()`` builds, rebuilt when a step raises (a MuJoCo instability, a
+    robosuite exception) instead of ending the run.
+
+    The failed step ends the episode as truncated (``done`` and ``truncated``, not
+    ``terminated``), with zero reward and the observation it started from, and writes
+    ``("next", "env_error")`` so the learner counts it; the collector then resets, so the next
+    step starts a fresh episode of the rebuilt env. A wrapper, not a ``Transform``: a
+    transform's ``_step`` runs after the base env's step, the call that raised.
+    """
+
+    def __init__(self, make_env: Callable[[], EnvBase]):
+        env = make_env()
+        super().__init__(device=env.device, batch_size=env.batch_size)
+        self._make_env, self.env = make_env, env
+        self.full_observation_spec = self.env.full_observation_spec.clone()
+        self.full_observation_spec["env_error"] = Unbounded(
+            (*self.batch_size, 1), dtype=torch.bool, device=self.device
+        )
+        self.full_state_spec = self.env.full_state_spec.clone()
+        self.full_action_spec = self.env.full_action_spec.clone()
+        self.full_reward_spec = self.env.full_reward_spec.clone()
+        self.full_done_spec = self.env.full_done_spec.clone()
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        return self.env.reset(tensordict, **kwargs).set("env_error", self._flag(False))
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return self.env._step(tensordict).set("env_error", self._flag(False))
+        except Exception as err:  # whatever the simulator raises; the run must go on
+            print(f"env raised {type(err).__name__}: {err}; rebuilt, episode truncated")
+            self.env.close(raise_if_closed=False)
+            self.env = self._make_env()
+        out = self.full_observation_spec.zero()
+        out.update(tensordict.select(*self.full_observation_spec.keys(True, True), strict=False))
+        out.update(self.full_reward_spec.zero()).update(self.full_done_spec.zero())
+        for key in ("done", "truncated"):
+            out.get(key).fill_(True)
+        return out.set("env_error", self._flag(True))
+
+    def _flag(self, value: bool) -> torch.Tensor:
+        return torch.full((*self.batch_size, 1), value, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.env.set_seed(seed)
+
+
 def _make_envs(env_fns: list[Callable[[], EnvBase]]) -> EnvBase:
-    """One env, or a ``SerialEnv`` of several (module level, so a worker can unpickle it)."""
+    """One env, or a ``SerialEnv`` of several, each a :class:`RebuildOnError` (module level, so
+    a worker can unpickle it)."""
+    env_fns = [partial(RebuildOnError, fn) for fn in env_fns]
     return env_fns[0]() if len(env_fns) == 1 else SerialEnv(len(env_fns), env_fns)
 
 

@@ -126,6 +126,7 @@ class OptimConfig:
     grad_clip: float = 10.0
     sampler: Literal["episode", "transition"] = "episode"
     precision: Literal["auto", "float32", "bfloat16"] = "auto"  # autocast of the loss forwards
+    max_nonfinite: int = 10  # consecutive updates with a non-finite loss/gradient before a stop
 
 
 @dataclass(frozen=True)
@@ -192,7 +193,7 @@ class TrainConfig:
     device: str = "cpu"
     preset: str = "custom"
     ablation: str = "none"
-    logger: Literal["csv", "tensorboard", "wandb", "none"] = "csv"
+    logger: Literal["csv", "tensorboard", "mlflow", "wandb", "none"] = "csv"
     runs_root: str = "runs"
     run_dir: str | None = None
     resume: bool = False
@@ -325,6 +326,7 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("optim.lr", lambda v: v > 0, _POSITIVE),
     ("optim.batch_size", lambda v: v > 0, _POSITIVE),
     ("optim.grad_clip", lambda v: v > 0, _POSITIVE),
+    ("optim.max_nonfinite", lambda v: v > 0, _POSITIVE),
     ("schedule.beta0", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     ("schedule.beta_final", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     ("schedule.beta_steps", lambda v: v > 0, _POSITIVE),

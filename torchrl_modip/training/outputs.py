@@ -5,7 +5,13 @@ Layout of one run::
     <run_dir>/
         config.yaml            the resolved typed config of the run
         checkpoints/last.pt    latest checkpoint (atomic), what resume=true continues
-        logs/<exp_name>/       TorchRL logger output (CSV: scalars/<name>.csv)
+        checkpoints/previous.pt  the one before, resume's fallback when last.pt is unusable
+        logs/                  TorchRL logger output: <exp_name>/scalars/<name>.csv (CSV),
+                               <exp_name>/events.* (TensorBoard), mlflow.db (MLflow),
+                               wandb/offline-run-* (W&B offline)
+
+Every path is derived from the run directory the run is in, never stored in a checkpoint: a
+copied or moved run writes into its own directory.
         results.json           BC and MODIP evaluations, env steps, wall time per stage
         learning_curve.png     eval metric vs env steps, BC level as a line
 """
@@ -14,16 +20,19 @@ from __future__ import annotations
 
 import json
 import os
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
 import yaml
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
+from torchrl.record.loggers.mlflow import MLFlowLogger
 
 from torchrl_modip.training.config import ConfigError, TrainConfig
 
 CHECKPOINT = Path("checkpoints") / "last.pt"
+PREVIOUS_CHECKPOINT = Path("checkpoints") / "previous.pt"
 
 
 def run_group(cfg: TrainConfig) -> Path:
@@ -50,26 +59,87 @@ def resolve_run_dir(cfg: TrainConfig) -> Path:
     return path
 
 
+def check_writable(run_dir: Path) -> None:
+    """Raise a one-line ``ConfigError`` when checkpoints cannot be written in ``run_dir``
+    (checked at start, so no work is done that could not be saved)."""
+    directory = run_dir / CHECKPOINT.parent
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=directory):
+            pass
+    except OSError as err:
+        raise ConfigError(
+            f"run_dir: cannot write checkpoints in {directory} ({err.strerror or err})"
+        ) from err
+
+
 def write_config(cfg: TrainConfig, run_dir: Path) -> None:
     (run_dir / "config.yaml").write_text(yaml.safe_dump(cfg.to_dict(), sort_keys=False))
 
 
+class ResumableMLFlowLogger(MLFlowLogger):
+    """TorchRL's ``MLFlowLogger`` that can continue its MLflow run: TorchRL 0.14 starts a new
+    run on every construction and keeps no run id in its state, so a resumed run would
+    split its curves over two MLflow runs."""
+
+    def __init__(self, exp_name: str, tracking_uri: str, run_id: str | None = None, **kwargs):
+        self._run_id = run_id
+        super().__init__(exp_name, tracking_uri, **kwargs)
+
+    def _create_experiment(self):
+        if self._run_id is None:
+            return super()._create_experiment()
+        import mlflow
+
+        run = mlflow.start_run(run_id=self._run_id)
+        self.id = run.info.experiment_id
+        return run
+
+    def _checkpoint_state(self) -> dict[str, Any]:
+        return {**super()._checkpoint_state(), "run_id": self.experiment.info.run_id}
+
+    def shutdown(self, timeout: float | None = None) -> None:
+        """End the MLflow run (it is process-global: the next logger could not start one)."""
+        import mlflow
+
+        super().shutdown(timeout)
+        mlflow.end_run()
+
+
 def make_logger(cfg: TrainConfig, run_dir: Path, state: dict | None = None) -> Logger | None:
-    """A TorchRL logger in ``run_dir/logs``; ``state`` (its ``state_dict``) continues a run."""
+    """A TorchRL logger in ``run_dir/logs``; ``state`` (its ``state_dict``) continues a run.
+
+    The directory always comes from ``run_dir``, not from ``state`` (whose ``log_dir`` is the
+    absolute path the run had when it was saved). MLflow uses a SQLite store in the run's
+    ``logs/`` (MLflow 3.10+ refuses file stores by default).
+    """
     if cfg.logger == "none":
         return None
-    try:
-        if state is not None:
-            logger = get_logger(cfg.logger, "", "", state_dict=state)
-            _rewrite_csv(logger, state)
-            return logger
+    log_dir = run_dir / "logs"
+    if state is None:
         exp_name = generate_exp_name("MODIP", f"{cfg.task.name}-{cfg.preset}-s{cfg.seed}")
-        kwargs: dict[str, Any] = {}
-        if cfg.logger == "wandb":
-            kwargs["wandb_kwargs"] = {"project": "torchrl_modip", "config": cfg.to_dict()}
-        return get_logger(cfg.logger, str(run_dir / "logs"), exp_name, **kwargs)
+    else:
+        exp_name, state = state["exp_name"], {**state, "log_dir": str(log_dir)}
+    try:
+        if cfg.logger == "mlflow":
+            log_dir.mkdir(parents=True, exist_ok=True)
+            run_id = (state or {}).get("local", {}).get("run_id")
+            logger = ResumableMLFlowLogger(
+                exp_name,
+                f"sqlite:///{(log_dir / 'mlflow.db').resolve()}",
+                run_id=run_id,
+                artifact_location=(log_dir / "mlartifacts").resolve().as_uri(),
+            )
+        else:
+            kwargs: dict[str, Any] = {}
+            if cfg.logger == "wandb":
+                kwargs["wandb_kwargs"] = {"project": "torchrl_modip", "config": cfg.to_dict()}
+            logger = get_logger(cfg.logger, str(log_dir), exp_name, state_dict=state, **kwargs)
     except ImportError as err:
         raise ConfigError(f"logger: {cfg.logger} needs a package that is missing ({err})") from err
+    if state is not None:
+        _rewrite_csv(logger, state)
+    return logger
 
 
 def _rewrite_csv(logger: Logger, state: dict) -> None:

@@ -25,6 +25,15 @@ A resumed run restores every network, target, optimizer, the online buffer, the 
 the RNG states, and rewrites the CSV logs to what the checkpoint had seen, so the run reaches
 the same final step with no step logged twice. An interrupted env episode is not resumed (a
 MuJoCo simulator state is not checkpointed): collection restarts with a fresh episode.
+
+Faults end in one line, never a traceback after lost work: SIGTERM/SIGINT stop the run with a
+checkpoint (:class:`RunStopped`, exit code 128 + signal) after the current offline update, or
+online after the current batch's updates and bookkeeping (a stop mid-batch would leave that
+batch's log line and evaluation undone);
+an unusable ``last.pt`` is replaced by ``previous.pt`` on resume; an unwritable run directory
+is refused before any work, a failed checkpoint write stops the run with the previous
+checkpoint intact; updates with a non-finite loss or gradient are skipped and counted, and
+``optim.max_nonfinite`` of them in a row stop the run without overwriting the last checkpoint.
 """
 
 from __future__ import annotations
@@ -32,6 +41,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import random
+import signal
+import sys
+import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -51,7 +63,8 @@ from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.checkpoint import (
-    load_checkpoint,
+    CHECKPOINT_VERSION,
+    load_checkpoint_or_previous,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -62,6 +75,8 @@ from torchrl_modip.training.datasets import load_task_dataset, make_task_env
 from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.outputs import (
     CHECKPOINT,
+    PREVIOUS_CHECKPOINT,
+    check_writable,
     make_logger,
     plot_learning_curve,
     resolve_run_dir,
@@ -86,6 +101,8 @@ class TrainState:
     next_episode: int = 0  # first online episode id of the next collector
     next_eval: int = 0  # env step of the next evaluation
     next_checkpoint: int = 0  # env step of the next checkpoint
+    skipped_updates: int = 0  # updates skipped for a non-finite loss or gradient, all stages
+    env_errors: int = 0  # collection env steps that raised (env rebuilt, episode truncated)
     bc_eval: dict | None = None
     history: list = field(default_factory=list)  # one dict per evaluation
     timings: dict = field(default_factory=dict)  # wall seconds per stage
@@ -97,6 +114,52 @@ def _make_collect_env(task: TaskConfig, seed: int, primer: Transform) -> EnvBase
     env = make_task_env(task, seed=seed, primer=primer)
     env.append_transform(RewardSum())
     return env
+
+
+class RunStopped(SystemExit):
+    """The run stopped before its end; ``str()`` is the one line that says why.
+
+    A ``SystemExit`` so that an entry point which does not catch it exits with ``code`` and
+    no traceback (the trainer has already printed the line); library callers can catch it.
+    Codes: 128 + the signal number for SIGTERM/SIGINT (a checkpoint was written), 1 for a
+    checkpoint that cannot be written or for diverging updates (the last good one is kept).
+    """
+
+    def __init__(self, message: str, code: int):
+        super().__init__(code)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class _StopSignals:
+    """``with _StopSignals() as stop:`` SIGTERM and SIGINT set ``stop.signum`` instead of
+    killing the process, so the loops can stop at a boundary with a checkpoint; a second
+    signal acts at once through the previous handler. The previous handlers come back on
+    exit. Outside the main thread (where Python cannot install handlers) nothing changes."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+            return
+        signal.signal(signum, self._previous[signum])
+        signal.raise_signal(signum)
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
 
 
 class _Timer:
@@ -141,9 +204,14 @@ class MODIPTrainer:
         run_dir: str | Path | None = None,
     ):
         self.run_dir = Path(run_dir) if run_dir is not None else resolve_run_dir(cfg)
+        check_writable(self.run_dir)  # before any work, not at the first checkpoint
         ckpt = None
         if cfg.resume:
-            ckpt = load_checkpoint(self.run_dir / CHECKPOINT)
+            ckpt, note = load_checkpoint_or_previous(
+                self.run_dir / CHECKPOINT, self.run_dir / PREVIOUS_CHECKPOINT
+            )
+            if note:
+                print(f"resume: {note}", file=sys.stderr)
             cfg = TrainConfig.from_dict(ckpt["config"]).replace(resume=True)
         self.cfg = cfg
         self.device = torch.device(cfg.device)
@@ -216,6 +284,8 @@ class MODIPTrainer:
             write_config(cfg, self.run_dir)
             self.logger = make_logger(cfg, self.run_dir)
         self.timer = _Timer(self.state.timings)
+        self._stop = _StopSignals()
+        self._nonfinite_streak = 0  # consecutive skipped updates (not checkpointed)
 
     # ------------------------------------------------------------------ public
     def train(self) -> dict:
@@ -228,22 +298,28 @@ class MODIPTrainer:
             "online": self._online,
         }
         try:
-            while self.state.stage != "done":
-                stages[self.state.stage]()
-                self.timer.add("total_s", time.perf_counter() - start)
-                start = time.perf_counter()
-                self.state.stage = STAGES[STAGES.index(self.state.stage) + 1]
-                self.state.stage_step = 0
-                self.save()
+            with self._stop:
+                while self.state.stage != "done":
+                    stages[self.state.stage]()
+                    self.timer.add("total_s", time.perf_counter() - start)
+                    start = time.perf_counter()
+                    self.state.stage = STAGES[STAGES.index(self.state.stage) + 1]
+                    self.state.stage_step = 0
+                    self.save()
+                    self._stop_if_signalled(saved=True)
             return self._finish()
+        except RunStopped as stop:
+            print(stop, file=sys.stderr)
+            raise
         finally:
             if self.logger is not None and hasattr(self.logger, "close"):
                 self.logger.close()
 
     def save(self) -> Path:
-        """Atomically write the run's full state to ``<run_dir>/checkpoints/last.pt``."""
+        """Atomically write the run's full state to ``<run_dir>/checkpoints/last.pt``, the
+        checkpoint before it kept as ``previous.pt``; a failed write stops the run."""
         state = {
-            "version": 1,
+            "version": CHECKPOINT_VERSION,
             "config": self.cfg.to_dict(),
             "obs_dim": self.agent.obs_dim,
             "action_dim": self.agent.action_dim,
@@ -256,7 +332,49 @@ class MODIPTrainer:
             "rng": rng_state(),
             "logger": None if self.logger is None else self.logger.state_dict(),
         }
-        return save_checkpoint(state, self.run_dir / CHECKPOINT)
+        path = self.run_dir / CHECKPOINT
+        try:
+            return save_checkpoint(state, path, previous=self.run_dir / PREVIOUS_CHECKPOINT)
+        except OSError as err:
+            raise RunStopped(
+                f"error: cannot write checkpoint {path} ({err.strerror or err}); the previous "
+                "checkpoint is intact: free space or fix permissions, then resume=true",
+                1,
+            ) from err
+
+    def _stop_if_signalled(self, *, saved: bool = False) -> None:
+        """At a step boundary: after SIGTERM/SIGINT, checkpoint (unless just ``saved``) and stop."""
+        if self._stop.signum is None:
+            return
+        path = self.run_dir / CHECKPOINT if saved else self.save()
+        name = signal.Signals(self._stop.signum).name
+        where = f"stage {self.state.stage}, " + (
+            f"env step {self.state.env_steps}"
+            if self.state.stage == "online"
+            else f"update {self.state.stage_step}"
+        )
+        raise RunStopped(
+            f"stopped by {name} at {where}: checkpoint {path}; resume=true continues",
+            128 + self._stop.signum,
+        )
+
+    def _count_skipped(self, metrics: dict) -> None:
+        """Count an update whose model or policy step was skipped as non-finite; stop after
+        ``optim.max_nonfinite`` in a row, without saving, so the last checkpoint is one from
+        before the divergence."""
+        if not (metrics.get("skipped_model", 0) or metrics.get("skipped_policy", 0)):
+            self._nonfinite_streak = 0
+            return
+        self.state.skipped_updates += 1
+        self._nonfinite_streak += 1
+        limit = self.cfg.optim.max_nonfinite
+        if self._nonfinite_streak >= limit:
+            raise RunStopped(
+                f"error: {limit} consecutive updates had a non-finite loss or gradient "
+                f"(optim.max_nonfinite={limit}), all skipped; stopped without saving, "
+                f"{self.run_dir / CHECKPOINT} is from before the divergence",
+                1,
+            )
 
     # ------------------------------------------------------------------ stages
     def _pretrain_model(self) -> None:
@@ -278,16 +396,20 @@ class MODIPTrainer:
             while state.stage_step < steps:
                 with self.timer(f"{stage}_pretrain_s"):
                     metrics = update(self.buffer.sample(0).to(self.device))
+                self._count_skipped(metrics)
                 state.stage_step += 1
                 bar.update()
                 for key, value in metrics.items():
                     logs[key].append(value)
                 if state.stage_step % cfg.log_every == 0 or state.stage_step == steps:
-                    self._log(f"pretrain_{stage}", _mean(logs), state.stage_step)
-                    bar.set_postfix(loss=f"{sum(_mean(logs).values()):.3f}")
+                    means = _mean(logs)
+                    self._log(f"pretrain_{stage}", means, state.stage_step)
+                    bar.set_postfix(loss=f"{sum(means.values()):.3f}")
                     logs.clear()
                 if state.stage_step % cfg.checkpoint_every == 0 and state.stage_step < steps:
                     self.save()
+                if state.stage_step < steps:
+                    self._stop_if_signalled()
 
     def _eval_bc(self) -> None:
         """Freeze the cloned DP as the BC policy and evaluate it (and the planner) at step 0."""
@@ -340,6 +462,7 @@ class MODIPTrainer:
                         timing.pop_ms_per_call() / cfg.online.num_envs
                     )
                 self._log_episodes(batch, logs)
+                state.env_errors += int(batch.get(("next", "env_error")).sum())
 
                 state.update_credit += cfg.online.updates_per_step * frames
                 n_updates = int(state.update_credit)
@@ -347,7 +470,9 @@ class MODIPTrainer:
                 with self.timer("finetune_s"):
                     update_start = time.perf_counter()
                     for _ in range(n_updates):
-                        for key, value in self._online_update().items():
+                        metrics = self._online_update()
+                        self._count_skipped(metrics)
+                        for key, value in metrics.items():
                             logs[key].append(value)
                     if n_updates:
                         logs["time/updates_per_s"].append(
@@ -355,6 +480,8 @@ class MODIPTrainer:
                         )
                 collector.sync(state.updates)
                 if state.env_steps >= next_log or state.env_steps >= cfg.online.total_steps:
+                    logs["skipped_updates"] = [state.skipped_updates]
+                    logs["env_errors"] = [state.env_errors]
                     self._log("train", _mean(logs), state.env_steps)
                     logs.clear()
                     next_log = (state.env_steps // cfg.log_every + 1) * cfg.log_every
@@ -369,6 +496,7 @@ class MODIPTrainer:
                     ) * cfg.checkpoint_every
                 if done:
                     break
+                self._stop_if_signalled()
                 collect_start = time.perf_counter()
         finally:
             bar.close()
@@ -384,13 +512,12 @@ class MODIPTrainer:
         with self._autocast():
             out = self.model_loss(batch)
             loss = self.model_loss.total(out)
-        self.model_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = clip_grad_norm_(self.model_params, self.cfg.optim.grad_clip)
-        self.model_optim.step()
-        self.target_updater.step()
+        grad_norm, finite = self._step(loss, self.model_params, self.model_optim)
+        if finite:
+            self.target_updater.step()
         metrics = {key: value.detach() for key, value in out.items()}
         metrics["grad_norm_model"] = grad_norm
+        metrics["skipped_model"] = float(not finite)
         return metrics
 
     def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
@@ -406,13 +533,23 @@ class MODIPTrainer:
         with self._autocast():
             out = loss_module(td)
             loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-        self.policy_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = clip_grad_norm_(self.policy_params, self.cfg.optim.grad_clip)
-        self.policy_optim.step()
+        grad_norm, finite = self._step(loss, self.policy_params, self.policy_optim)
         metrics = {key: value.detach() for key, value in out.items()}
         metrics["grad_norm_policy"] = grad_norm
+        metrics["skipped_policy"] = float(not finite)
         return metrics
+
+    def _step(self, loss: torch.Tensor, params: list, optim: torch.optim.Optimizer):
+        """``(grad_norm, finite)``: backward, clipping, and the optimizer step only when the
+        loss and gradient norm are finite (else the parameters and optimizer state stay as
+        they were). The check reads one value from the device per update."""
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = clip_grad_norm_(params, self.cfg.optim.grad_clip)
+        finite = bool(torch.isfinite(loss.detach()) & torch.isfinite(grad_norm))
+        if finite:
+            optim.step()
+        return grad_norm, finite
 
     def _bc_update(self, batch: TensorDictBase) -> dict[str, float]:
         return self._policy_update(batch, self.bc_loss)
