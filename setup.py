@@ -6,7 +6,11 @@ setup(
     description="MODIP: model-based optimization for diffusion policies, built on TorchRL",
     long_description=open("README.md", encoding="utf-8").read(),
     long_description_content_type="text/markdown",
-    packages=find_packages(include=["torchrl_modip", "torchrl_modip.*"]),
+    # configs/ stays at the repository's top level and ships as the package torchrl_modip.configs
+    # (its YAML as package data): the installed trainer composes it with Hydra's pkg:// source.
+    packages=[*find_packages(include=["torchrl_modip*"]), "torchrl_modip.configs"],
+    package_dir={"torchrl_modip.configs": "configs"},
+    package_data={"torchrl_modip.configs": ["*.yaml", "*/*.yaml"]},
     include_package_data=True,
     python_requires=">=3.10",
     install_requires=[
@@ -24,6 +28,7 @@ setup(
         "tqdm>=4.60",
         "matplotlib>=3.7",
     ],
+    entry_points={"console_scripts": ["torchrl-modip-train = torchrl_modip.train:main"]},
     extras_require={
         "test": ["pytest>=8", "ruff>=0.6"],
         # TorchRL's TensorboardLogger, MLFlowLogger (SQLite store) and WandbLogger (offline ok)

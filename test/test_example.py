@@ -1,5 +1,6 @@
-"""Entry points: ``examples/modip_d4rl.py`` (bad overrides, missing dataset, resume after
-SIGKILL), ``python -m torchrl_modip.evaluate`` and the custom-loop example."""
+"""Entry points: ``python -m torchrl_modip.train`` as ``examples/modip_d4rl.py`` runs it (bad
+overrides, missing dataset, resume after SIGKILL), ``python -m torchrl_modip.evaluate`` and the
+custom-loop example."""
 
 from __future__ import annotations
 
@@ -15,12 +16,11 @@ import pytest
 import torch
 
 from torchrl_modip import evaluate as evaluate_cli
+from torchrl_modip import train
 from torchrl_modip.collect import collect
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "examples" / "modip_d4rl.py"
-sys.path.insert(0, str(SCRIPT.parent))
-import modip_d4rl  # noqa: E402
 
 TINY = [
     "preset=smoke",
@@ -79,7 +79,7 @@ def test_bad_override_one_line_subprocess(args, expected):
     ],
 )
 def test_bad_override_one_line(args, expected, capsys):
-    assert modip_d4rl.main(args) == 2
+    assert train.main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and expected in err[0]
 
@@ -95,13 +95,13 @@ def test_missing_dataset_is_recorded_then_trained(tmp_path, capsys):
         "eval.every=20",
         *TINY,
     ]
-    assert modip_d4rl.main(args) == 0
+    assert train.main(args) == 0
     out = capsys.readouterr().out
     notice = [line for line in out.splitlines() if "not available" in line]
     assert len(notice) == 1 and "local/hopper/random3-v0" in notice[0]
     assert (tmp_path / "empty_root" / "local" / "hopper" / "random3-v0").is_dir()
     # A second run reuses the recorded dataset instead of recording again.
-    assert modip_d4rl.main(args) == 0
+    assert train.main(args) == 0
     assert "using local dataset local/hopper/random3-v0" in capsys.readouterr().out
 
 
@@ -157,7 +157,7 @@ def test_resume_after_sigkill(minari_root, tmp_path, collector):
 def test_evaluate_cli(minari_root, tmp_path, capsys):
     run_dir = tmp_path / "run"
     args = [*TINY, *data_args(minari_root), f"run_dir={run_dir}", "online.total_steps=20"]
-    assert modip_d4rl.main(args + ["online.frames_per_batch=20", "eval.every=20"]) == 0
+    assert train.main(args + ["online.frames_per_batch=20", "eval.every=20"]) == 0
     capsys.readouterr()
     ckpt = run_dir / "checkpoints" / "last.pt"
     for mode in ("planner", "policy", "bc"):

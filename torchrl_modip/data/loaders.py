@@ -466,3 +466,23 @@ def check_dataset_matches_env(td: TensorDict, env, *, name: str = "dataset") -> 
                 field=key,
                 fix="Use a dataset recorded for this task (same observation layout).",
             )
+
+
+def check_minari_env(
+    dataset_id: str, env_id: str, *, root: str | os.PathLike | None = None
+) -> None:
+    """Raise DatasetError unless the Minari dataset was recorded on the gymnasium env ``env_id``.
+
+    Why: shapes do not tell tasks apart (HalfCheetah and Walker2d are both 17/6), so
+    :func:`check_dataset_matches_env` accepts another task's data. Minari stores the recording
+    env's spec with the dataset; one without a spec (``env_spec`` None) cannot be checked.
+    """
+    with minari_root(root):
+        spec = minari.load_dataset(dataset_id).spec.env_spec
+    if spec is not None and spec.id != env_id:
+        raise DatasetError(
+            f"Minari dataset '{dataset_id}'",
+            f"was recorded on {spec.id}, but the task's env is {env_id}",
+            field="env_spec",
+            fix="Use a dataset recorded on the task's env, or pick the task it was recorded for.",
+        )

@@ -6,6 +6,7 @@ from tensordict import TensorDict
 from torchrl.envs import EnvBase, StepCounter, Transform
 
 from torchrl_modip.data import DatasetError, load_d4rl_hdf5, load_minari, load_robomimic_hdf5
+from torchrl_modip.data.loaders import check_minari_env
 from torchrl_modip.envs import make_env, task_info
 from torchrl_modip.training.config import TaskConfig
 
@@ -35,11 +36,14 @@ def dataset_is_absent(err: DatasetError) -> bool:
 def load_task_dataset(task: TaskConfig) -> TensorDict:
     """The task's offline TED dataset, read with the loader ``task.dataset_kind`` names.
 
-    Raises ``DatasetError`` (see :func:`dataset_is_absent`) when it is missing or invalid; the
-    entry point decides whether to record a local one with ``torchrl_modip.collect``.
+    Raises ``DatasetError`` (see :func:`dataset_is_absent`) when it is missing or invalid, or
+    when a Minari dataset was recorded on another env than the task's; the entry point decides
+    whether to record a local one with ``torchrl_modip.collect``.
     """
     if task.dataset_kind == "d4rl_hdf5":
         return load_d4rl_hdf5(task.dataset)
     if task.dataset_kind == "robomimic_hdf5":
         return load_robomimic_hdf5(task.dataset)
-    return load_minari(task.dataset, root=task.dataset_root, download=task.download)
+    data = load_minari(task.dataset, root=task.dataset_root, download=task.download)
+    check_minari_env(task.dataset, task_info(task.name).env_id, root=task.dataset_root)
+    return data
