@@ -184,6 +184,20 @@ def test_unavailable_device_is_refused_before_recording(tmp_path, capsys, monkey
 
 
 @pytest.fixture
+def seen(monkeypatch) -> list:
+    """The configs the entry point builds trainers with (no trainer is built)."""
+    configs = []
+
+    class Trainer:
+        def __init__(self, cfg):
+            configs.append(cfg)
+            raise FileNotFoundError("stopped before training")
+
+    monkeypatch.setattr(train, "MODIPTrainer", Trainer)
+    return configs
+
+
+@pytest.fixture
 def finished_run(minari_root, tmp_path) -> list[str]:
     """The arguments of a finished tiny run, with its run_dir."""
     args = [*hopper_args(minari_root, tmp_path), f"run_dir={tmp_path / 'run'}"]
@@ -200,19 +214,24 @@ def test_resume_refuses_changes_to_the_run_by_name(finished_run, capsys):
     assert "ablation (none -> prior_mlp)" in line and "online.total_steps (" not in line
 
 
-def test_resume_applies_safe_overrides_to_the_saved_config(finished_run, tmp_path, monkeypatch):
+def test_resume_applies_safe_overrides_to_the_saved_config(finished_run, tmp_path, seen):
     """The trainer gets the checkpoint's config plus the safe changes; keys the user did not
     give keep their saved value, even where today's defaults differ."""
-    seen = []
-
-    class Trainer:
-        def __init__(self, cfg):
-            seen.append(cfg)
-            raise FileNotFoundError("stop here")
-
-    monkeypatch.setattr(train, "MODIPTrainer", Trainer)
     args = ["preset=smoke", f"run_dir={tmp_path / 'run'}", "resume=true"]  # no tiny sizes
     assert train.main([*args, "online.total_steps=40", "eval.episodes=2", "logger=none"]) == 2
     (cfg,) = seen
     assert (cfg.online.total_steps, cfg.eval.episodes, cfg.logger) == (40, 2, "none")
     assert cfg.planner.num_samples == 16 and cfg.resume and cfg.run_dir == str(tmp_path / "run")
+
+
+def test_resume_reads_the_previous_checkpoint_when_the_last_is_corrupt(
+    finished_run, tmp_path, seen, capsys
+):
+    """The config is read through the trainer's fallback, which is announced once."""
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    last.write_bytes(last.read_bytes()[:1000])  # truncated
+    capsys.readouterr()
+    train.main([*finished_run, "resume=true"])
+    notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("resume:")]
+    assert len(notes) == 1 and "previous.pt" in notes[0]
+    assert seen[0].planner.num_samples == 16 and (last.parent / "last.pt.corrupt").is_file()

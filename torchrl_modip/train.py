@@ -56,10 +56,10 @@ from torchrl_modip.training import (
     MODIPTrainer,
     TrainConfig,
     dataset_is_absent,
-    load_checkpoint,
     load_task_dataset,
 )
-from torchrl_modip.training.outputs import CHECKPOINT, resolve_run_dir
+from torchrl_modip.training.checkpoint import load_checkpoint_or_previous
+from torchrl_modip.training.outputs import CHECKPOINT, PREVIOUS_CHECKPOINT, resolve_run_dir
 
 CONFIG_MODULE = "torchrl_modip.configs"
 # Keys a resumed run may change: how long it runs, how it is evaluated, logged and checkpointed,
@@ -160,7 +160,11 @@ def resume_config(data: dict, overrides: Sequence[str]) -> TrainConfig:
     run_dir = resolve_run_dir(
         TrainConfig.from_dict(which | {"task": {"name": data["task"]["name"]}, "resume": True})
     )
-    saved = TrainConfig.from_dict(load_checkpoint(run_dir / CHECKPOINT)["config"])
+    # The trainer's own fallback: an unusable last.pt is replaced by previous.pt, said once here.
+    ckpt, note = load_checkpoint_or_previous(run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT)
+    if note:
+        print(f"resume: {note}", file=sys.stderr)
+    saved = TrainConfig.from_dict(ckpt["config"])
     old = saved.to_dict()  # typed and complete: a key added since the run has its default
     changes, refused = {}, []
     for key in override_keys(overrides):
