@@ -235,3 +235,12 @@ def test_resume_reads_the_previous_checkpoint_when_the_last_is_corrupt(
     notes = [line for line in capsys.readouterr().err.splitlines() if line.startswith("resume:")]
     assert len(notes) == 1 and "previous.pt" in notes[0]
     assert seen[0].planner.num_samples == 16 and (last.parent / "last.pt.corrupt").is_file()
+
+
+def test_resume_extends_a_finished_run(finished_run, tmp_path):
+    """A finished 20-step run resumed with online.total_steps=40 goes back online to step 40."""
+    ckpt = tmp_path / "run" / "checkpoints" / "last.pt"
+    assert torch.load(ckpt, weights_only=False)["state"]["env_steps"] == 20
+    assert train.main([*finished_run, "resume=true", "online.total_steps=40", "eval.every=40"]) == 0
+    state = torch.load(ckpt, weights_only=False)["state"]
+    assert state["stage"] == "done" and state["env_steps"] == 40

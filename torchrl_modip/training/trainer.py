@@ -192,8 +192,11 @@ class MODIPTrainer:
         dataset: the offline TED dataset; default: loaded from ``cfg.task``.
         run_dir: where outputs go; default: :func:`~torchrl_modip.training.outputs.resolve_run_dir`.
 
-    ``cfg.resume=True`` continues the run directory's last checkpoint with the configuration
-    saved in it (the given ``cfg`` only chooses which run).
+    ``cfg.resume=True`` continues the run directory's last checkpoint with ``cfg`` as given:
+    pass the checkpoint's saved config (``load_checkpoint(path)["config"]``) with only the
+    changes that are safe (budgets, evaluation and logging cadence), as
+    ``torchrl_modip.train.resume_config`` builds it. A finished run given a larger
+    ``online.total_steps`` goes back to its online stage.
     """
 
     def __init__(
@@ -212,7 +215,6 @@ class MODIPTrainer:
             )
             if note:
                 print(f"resume: {note}", file=sys.stderr)
-            cfg = TrainConfig.from_dict(ckpt["config"]).replace(resume=True)
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         torch.manual_seed(cfg.seed)
@@ -278,6 +280,8 @@ class MODIPTrainer:
         self.state.next_checkpoint = cfg.checkpoint_every
         if ckpt is not None:
             self._load(ckpt)
+            if self.state.stage == "done" and self.state.env_steps < cfg.online.total_steps:
+                self.state.stage = "online"  # a finished run extended by a larger budget
             self.logger = make_logger(cfg, self.run_dir, ckpt.get("logger"))
         else:
             self.run_dir.mkdir(parents=True, exist_ok=True)
