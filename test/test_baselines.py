@@ -79,14 +79,18 @@ def test_layer_norm_critic_ensemble_and_checkpoint_round_trip(tmp_path):
     assert weights.shape == (5, 16, 3) and (weights[0] != weights[1]).any()
     agent.update(_bandit(8))
     save_checkpoint(agent.state_dict(), tmp_path / "agent.pt")
-    copy = SACAgent.from_state_dict(load_checkpoint(tmp_path / "agent.pt"))
+    copies = [SACAgent.from_state_dict(load_checkpoint(tmp_path / "agent.pt"))]
+    copies.append(SACAgent.from_state_dict(agent.state_dict()))  # in memory: nothing shared
     batch = _bandit(8)
-    with torch.random.fork_rng():
-        agent.update(batch)
-    copy.update(batch)  # same RNG draws, same Adam moments: the same step
-    mine, theirs = agent.loss.state_dict(), copy.loss.state_dict()
-    assert mine.keys() == theirs.keys()
-    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+    for other in copies:
+        with torch.random.fork_rng():
+            other.update(batch)
+    agent.update(batch)  # same RNG draws, same Adam moments: the same step
+    mine = agent.loss.state_dict()
+    for other in copies:
+        theirs = other.loss.state_dict()
+        assert mine.keys() == theirs.keys()
+        assert all(torch.equal(mine[k], theirs[k]) for k in mine)
 
 
 def _log_steps(run_dir) -> list[int]:

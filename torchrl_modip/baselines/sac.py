@@ -19,6 +19,7 @@ Why each part is what it is:
 
 from __future__ import annotations
 
+import copy
 from dataclasses import asdict, dataclass
 
 import torch
@@ -196,10 +197,12 @@ class SACAgent:
 
     @classmethod
     def from_state_dict(cls, state: dict) -> SACAgent:
-        """The agent of :meth:`state_dict` (optimizer states too, when saved)."""
+        """The agent of :meth:`state_dict` (optimizer states too, when saved). The optimizer
+        states are copied: torch's ``load_state_dict`` keeps same-device tensors as they are, so
+        an agent rebuilt from another's in-memory state would share its Adam moments."""
         config = {**state["config"], "hidden": tuple(state["config"]["hidden"])}
         agent = cls(state["obs_dim"], state["action_dim"], SACConfig(**config))
         agent.loss.load_state_dict(state["loss"])
         for key, optimizer_state in state.get("optimizers", {}).items():
-            agent.optimizers[key].load_state_dict(optimizer_state)
+            agent.optimizers[key].load_state_dict(copy.deepcopy(optimizer_state))
         return agent
