@@ -56,7 +56,7 @@ from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
 from torchrl_modip.baselines import TRANSITION_KEYS, SACAgent, SACConfig, make_replay_buffer
-from torchrl_modip.cli import parse_key_values
+from torchrl_modip.cli import boolean, list_of, parse_key_values
 from torchrl_modip.envs import make_env, task_info
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
@@ -342,34 +342,18 @@ def _save(run_dir, task, seed, agent, counters, thresholds, result, buffer) -> N
     save_checkpoint(state, run_dir / "last.pt")
 
 
-def _bool(value: str) -> bool:
-    if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
-        raise ValueError(f"expected true or false, got {value!r}")
-    return value.lower() in ("true", "1", "yes")
-
-
-def _list(item: Callable[[str], object]) -> Callable[[str], list]:
-    def parse(value: str) -> list:
-        body = value.strip()
-        if not (body.startswith("[") and body.endswith("]")):
-            raise ValueError(f"expected a list like [1,2], got {value!r}")
-        return [item(x) for x in body[1:-1].split(",") if x.strip()]
-
-    return parse
-
-
 _ARGS: dict[str, Callable[[str], object]] = {
     "task": str,
     "run_dir": str,
     "total_steps": int,
     "seed": int,
-    "thresholds": _list(float),
+    "thresholds": list_of(float),
     "eval_every": int,
     "eval_episodes": int,
     "warmup": int,
-    "hidden": _list(int),
+    "hidden": list_of(int),
     "batch_size": int,
-    "resume": _bool,
+    "resume": boolean,
     "threads": int,
 }
 

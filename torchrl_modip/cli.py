@@ -1,4 +1,5 @@
-"""``key=value`` command-line arguments for the small entry points (collect, evaluate)."""
+"""``key=value`` command-line arguments for the small entry points (collect, evaluate,
+behaviour, rlpd, scripted_lift): the parser and the value types they share."""
 
 from __future__ import annotations
 
@@ -24,3 +25,29 @@ def parse_key_values(
             f"missing required argument(s): {', '.join(f'{key}=<...>' for key in missing)}"
         )
     return kwargs
+
+
+def boolean(value: str) -> bool:
+    """``true/false``, ``1/0``, ``yes/no`` (any case)."""
+    if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+        raise ValueError(f"expected true or false, got {value!r}")
+    return value.lower() in ("true", "1", "yes")
+
+
+def positive_int(value: str) -> int:
+    number = int(value)
+    if number < 1:
+        raise ValueError(f"expected a positive integer, got {value!r}")
+    return number
+
+
+def list_of(item: Callable[[str], object]) -> Callable[[str], list]:
+    """A parser of ``[a,b,...]`` whose items ``item`` parses."""
+
+    def parse(value: str) -> list:
+        body = value.strip()
+        if not (body.startswith("[") and body.endswith("]")):
+            raise ValueError(f"expected a list like [1,2], got {value!r}")
+        return [item(x) for x in body[1:-1].split(",") if x.strip()]
+
+    return parse

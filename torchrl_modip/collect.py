@@ -50,7 +50,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from torchrl_modip.cli import parse_key_values
+from torchrl_modip.cli import boolean, parse_key_values
 from torchrl_modip.data.errors import DatasetError
 from torchrl_modip.data.loaders import flat_observation, minari_root, parse_minari_id
 from torchrl_modip.envs import make_gym_env
@@ -307,12 +307,6 @@ def collect_replay(
     return path
 
 
-def _bool(value: str) -> bool:
-    if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
-        raise ValueError(f"expected true or false, got {value!r}")
-    return value.lower() in ("true", "1", "yes")
-
-
 _ARGS: dict[str, Callable[[str], object]] = {
     "task": str,
     "dataset_id": str,
@@ -321,7 +315,7 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "action_noise": float,
     "seed": int,
     "root": str,
-    "overwrite": _bool,
+    "overwrite": boolean,
     "device": str,
     "replay": str,
     "upto": str,

@@ -15,7 +15,7 @@ import json
 import sys
 from collections.abc import Callable, Sequence
 
-from torchrl_modip.cli import parse_key_values
+from torchrl_modip.cli import parse_key_values, positive_int
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 
@@ -32,20 +32,13 @@ def _mode(value: str) -> str:
     return value
 
 
-def _positive(value: str) -> int:
-    number = int(value)
-    if number < 1:
-        raise ValueError(f"expected a positive integer, got {value!r}")
-    return number
-
-
 _ARGS: dict[str, Callable[[str], object]] = {
     "checkpoint": str,
-    "episodes": _positive,
+    "episodes": positive_int,
     "mode": _mode,
     "seed": int,
     "device": str,
-    "max_steps": _positive,
+    "max_steps": positive_int,
 }
 
 

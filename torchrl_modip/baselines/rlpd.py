@@ -74,13 +74,11 @@ from torchrl_modip.baselines.sac import (
 from torchrl_modip.behaviour import (
     EVAL_SEED_OFFSET,
     FRAMES_PER_BATCH,
-    _bool,
     _Interval,
-    _list,
     _read_log,
     _seed_everything,
 )
-from torchrl_modip.cli import parse_key_values
+from torchrl_modip.cli import boolean, list_of, parse_key_values
 from torchrl_modip.data import DatasetError
 from torchrl_modip.data.loaders import check_dataset_matches_env
 from torchrl_modip.envs import task_info
@@ -517,13 +515,13 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "eval_episodes": int,
     "max_episode_steps": int,
     "warmup": int,
-    "hidden": _list(int),
+    "hidden": list_of(int),
     "batch_size": int,
     "num_qvalue_nets": int,
     "num_min_q": int,
-    "backup_entropy": _bool,
-    "resume": _bool,
-    "progress": _bool,
+    "backup_entropy": boolean,
+    "resume": boolean,
+    "progress": boolean,
     "threads": int,
 }
 _TASK_KEYS = ("dataset", "dataset_kind", "dataset_root", "eval_episodes", "max_episode_steps")

@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from torchrl_modip.cli import parse_key_values
+from torchrl_modip.cli import boolean, parse_key_values, positive_int
 from torchrl_modip.envs import make_gym_env, obs_layout
 
 USAGE = (
@@ -259,24 +259,11 @@ def record(
     }
 
 
-def _positive(value: str) -> int:
-    number = int(value)
-    if number < 1:
-        raise ValueError(f"expected a positive integer, got {value!r}")
-    return number
-
-
 def _non_negative(value: str) -> float:
     number = float(value)
     if not number >= 0.0:  # also refuses nan
         raise ValueError(f"expected a number >= 0, got {value!r}")
     return number
-
-
-def _bool(value: str) -> bool:  # as collect's and behaviour's
-    if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
-        raise ValueError(f"expected true or false, got {value!r}")
-    return value.lower() in ("true", "1", "yes")
 
 
 def _hdf5_path(value: str) -> str:
@@ -287,10 +274,10 @@ def _hdf5_path(value: str) -> str:
 
 _ARGS = {
     "out": _hdf5_path,
-    "demos": _positive,
+    "demos": positive_int,
     "seed": int,
     "noise": _non_negative,
-    "successful_only": _bool,
+    "successful_only": boolean,
 }
 
 
