@@ -131,11 +131,13 @@ def test_installed_wheel_trains_from_another_directory(minari_root, tmp_path):
     shutil.rmtree(src)
     workdir = tmp_path / "elsewhere"
     workdir.mkdir()
+    # the installed package only: no PYTHONPATH pointing at a source tree
+    env = {k: v for k, v in ENV.items() if k != "PYTHONPATH"}
     out = subprocess.run(
         [env_dir / "bin" / "torchrl-modip-train", *hopper_args(minari_root, tmp_path)],
         capture_output=True,
         text=True,
-        env=ENV,
+        env=env,
         cwd=workdir,
         timeout=600,
     )
@@ -145,6 +147,7 @@ def test_installed_wheel_trains_from_another_directory(minari_root, tmp_path):
         [python, "-c", "import torchrl_modip.configs as c; print(c.__file__)"],
         capture_output=True,
         text=True,
+        env=env,
         cwd=workdir,
         check=True,
     ).stdout

@@ -19,6 +19,7 @@ from torchrl_modip.collect import collect
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.nn import Mish
 from torchrl_modip.planners import DPGuidedMPPIPlanner
+from torchrl_modip.planners.fused import FusedLatentRollout
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training import (
     ConfigError,
@@ -274,6 +275,23 @@ def test_same_seed_same_run(minari_root, tmp_path):
     for key in ("bc", "modip", "policy_only", "history"):
         assert runs[0][key] == runs[1][key], key
     assert runs[0]["history"] != runs[2]["history"]  # and the seed matters
+
+
+def test_fused_planner_sees_every_optimizer_step(minari_root, tmp_path):
+    """After online updates the planner's fused evaluator scores with the updated weights (the
+    optimizer must bump the parameters' version counters; fused Adam does not)."""
+    trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path))
+    trainer.agent.freeze_bc()
+    trainer._build_distill_loss()
+    wm = trainer.agent.world_model
+    fused = FusedLatentRollout(wm, trainer.agent.critic)  # as planner.compile=true uses it
+    z = wm.encode(torch.randn(8, trainer.agent.obs_dim)).detach()
+    actions = torch.rand(1, 8, trainer.agent.action_dim) * 2 - 1
+    for _ in range(3):
+        with torch.no_grad():
+            rewards, _ = fused.rollout(z, actions)
+            torch.testing.assert_close(rewards[0], wm.reward(z, actions[0]).squeeze(-1))
+        trainer._online_update()
 
 
 def test_compiled_bfloat16_planner_follows_training(minari_root, tmp_path):

@@ -259,9 +259,10 @@ class MODIPTrainer:
         self.target_updater = SoftUpdate(self.model_loss, tau=loss.tau)
         self.model_params = [p for p in self.model_loss.parameters() if p.requires_grad]
         self.policy_params = list(self.agent.actor.parameters())
-        # fused: one kernel per step for all parameters (Adam's per-tensor loop was ~10 %)
-        self.model_optim = torch.optim.Adam(self.model_params, lr=cfg.optim.lr, fused=True)
-        self.policy_optim = torch.optim.Adam(self.policy_params, lr=cfg.optim.lr, fused=True)
+        # foreach: multi-tensor Adam. Not fused=True: the fused kernel does not bump the
+        # parameters' version counters, by which the planner's fused evaluator sees new weights.
+        self.model_optim = torch.optim.Adam(self.model_params, lr=cfg.optim.lr, foreach=True)
+        self.policy_optim = torch.optim.Adam(self.policy_params, lr=cfg.optim.lr, foreach=True)
         self.amp_dtype, _, update_note = resolve_precision(cfg.optim.precision, False, self.device)
         _, _, planner_note = resolve_precision(
             cfg.planner.precision, cfg.planner.compile, self.device
