@@ -11,9 +11,9 @@ in one process:
 - ``model``: the world-model + critic step alone, ``policy``: the DP step alone, ``reg sample``:
   drawing the regulariser's chunks from the frozen BC policy (part of ``policy``).
 
-Variants: ``now`` (the library as it is: multi-tensor Adam, our Mish) and ``before`` (per-tensor Adam
-and ATen's Mish, the path before this benchmark existed). Thread CPU time is reported beside
-wall time: on a shared VM a preempted process loses wall time, not CPU time.
+Variants: ``now`` (the library as it is: multi-tensor Adam, our Mish) and ``before``
+(per-tensor Adam and ATen's Mish, the path before this benchmark existed). Thread CPU time is
+reported beside wall time: on a shared VM a preempted process loses wall time, not CPU time.
 
     python benchmarks/update.py [--size quick|paper] [--threads 1] [--rounds 20]
 """
