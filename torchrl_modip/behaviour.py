@@ -56,7 +56,7 @@ from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
 from torchrl_modip.baselines import TRANSITION_KEYS, SACAgent, SACConfig, make_replay_buffer
-from torchrl_modip.cli import boolean, list_of, parse_key_values
+from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.envs import make_env, task_info
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
@@ -369,24 +369,17 @@ def parse_args(argv: Sequence[str]) -> dict[str, object]:
     return kwargs
 
 
+def _run(kwargs: dict) -> str:
+    torch.set_num_threads(kwargs.pop("threads", 1))
+    result = train_behaviour(**kwargs)
+    if result is None:
+        return f"{kwargs['run_dir']} has reached total_steps already"
+    return f"last evaluation return {result.return_mean:.1f}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: exit 0 when done, 2 with one ``behaviour: error: ...`` line on a usage error."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(arg in ("-h", "--help", "help") for arg in argv):
-        print(f"{USAGE}\n\n{__doc__}")
-        return 0
-    try:
-        kwargs = parse_args(argv)
-        torch.set_num_threads(kwargs.pop("threads", 1))
-        result = train_behaviour(**kwargs)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"behaviour: error: {err} (see --help)", file=sys.stderr)
-        return 2
-    if result is None:
-        print(f"behaviour: {kwargs['run_dir']} has reached total_steps already")
-    else:
-        print(f"behaviour: last evaluation return {result.return_mean:.1f}")
-    return 0
+    return run_main("behaviour", argv, usage=USAGE, doc=__doc__, parse=parse_args, run=_run)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ behaviour, rlpd, scripted_lift): the parser and the value types they share."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Mapping, Sequence
 
 
@@ -51,3 +52,29 @@ def list_of(item: Callable[[str], object]) -> Callable[[str], list]:
         return [item(x) for x in body[1:-1].split(",") if x.strip()]
 
     return parse
+
+
+def run_main(
+    prog: str,
+    argv: Sequence[str] | None,
+    *,
+    usage: str,
+    doc: str,
+    parse: Callable[[Sequence[str]], dict],
+    run: Callable[[dict], str],
+    errors: tuple[type[Exception], ...] = (ValueError, FileNotFoundError),
+) -> int:
+    """A ``key=value`` entry point: ``--help`` prints ``usage`` and ``doc``; otherwise
+    ``run(parse(argv))`` and its message on one line (exit 0), or one ``<prog>: error: ...``
+    line (exit 2) for ``errors``."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(arg in ("-h", "--help", "help") for arg in argv):
+        print(f"{usage}\n\n{doc}")
+        return 0
+    try:
+        message = run(parse(argv))
+    except errors as err:
+        print(f"{prog}: error: {err} (see --help)", file=sys.stderr)
+        return 2
+    print(f"{prog}: {message}")
+    return 0

@@ -78,7 +78,7 @@ from torchrl_modip.behaviour import (
     _read_log,
     _seed_everything,
 )
-from torchrl_modip.cli import boolean, list_of, parse_key_values
+from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.data import DatasetError
 from torchrl_modip.data.loaders import check_dataset_matches_env
 from torchrl_modip.envs import task_info
@@ -548,24 +548,25 @@ def parse_args(argv: Sequence[str]) -> dict[str, object]:
     return {"task": task, **kwargs}
 
 
+def _run(kwargs: dict) -> str:
+    torch.set_num_threads(kwargs.pop("threads", 1))
+    results = train_rlpd(**kwargs)
+    if results is None:
+        return f"{kwargs['run_dir']} has reached total_steps already"
+    return f"final {results['metric']} {results['final']['metric']:.3f}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """CLI: exit 0 when done, 2 with one ``rlpd: error: ...`` line on a usage or data error."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(arg in ("-h", "--help", "help") for arg in argv):
-        print(f"{USAGE}\n\n{__doc__}")
-        return 0
-    try:
-        kwargs = parse_args(argv)
-        torch.set_num_threads(kwargs.pop("threads", 1))
-        results = train_rlpd(**kwargs)
-    except (ValueError, FileNotFoundError, DatasetError) as err:
-        print(f"rlpd: error: {err} (see --help)", file=sys.stderr)
-        return 2
-    if results is None:
-        print(f"rlpd: {kwargs['run_dir']} has reached total_steps already")
-    else:
-        print(f"rlpd: final {results['metric']} {results['final']['metric']:.3f}")
-    return 0
+    return run_main(
+        "rlpd",
+        argv,
+        usage=USAGE,
+        doc=__doc__,
+        parse=parse_args,
+        run=_run,
+        errors=(ValueError, FileNotFoundError, DatasetError),
+    )
 
 
 if __name__ == "__main__":
