@@ -272,11 +272,31 @@ def test_state_dict_round_trip_continues_identically(sampler):
     restored = make_buffer(chunk_len=3, beta_steps=10, seed=99, sampler=sampler)
     restored.load_state_dict(state)
     assert len(restored) == len(original)
-    for buffer in (original, restored):
-        buffer.extend(env_streams(2, 20, seed=2))
+    more = env_streams(2, 20, seed=2)
+    continued = more.clone()  # the first collector's ids go on; a new one's restart at 0
+    continued["collector", "traj_ids"] += state["next_episode"]
+    original.extend(continued)
+    restored.extend(more)
     assert len(restored) == len(original)
     for step in (0, 5, 10):
         assert (original.sample(step) == restored.sample(step)).all()
+
+
+def test_collector_after_restore_starts_new_episode_ids():
+    """A collector built after a resume numbers its trajectories from 0 again. Stored next to
+    the restored data's last episode (also id 0), the new episode must get a new id, or slices
+    would run across the two episodes."""
+    stream = episodes([30], first_id=0).unsqueeze(0)
+    stream["collector", "traj_ids"] = stream.pop("episode")
+    first = make_buffer(beta0=1.0, beta_final=1.0, seed=0)
+    first.extend(stream)
+    restored = make_buffer(beta0=1.0, beta_final=1.0, seed=0)
+    restored.load_state_dict(first.state_dict())
+    restored.extend(stream.clone())
+    stored = restored.online_buffer[:]["episode"].flatten()
+    assert stored.unique().tolist() == [0, 1]
+    for step in range(5):
+        assert_within_episodes(restored.sample(step))
 
 
 @pytest.mark.parametrize("sampler", ["episode", "transition"])

@@ -24,6 +24,11 @@ therefore holds back the last ``chunk_len - 1`` steps of every env's stream (whe
 their episode has ended) and writes them, with their chunks completed, on the next call.
 Online data thus enters the buffer with a fixed lag of ``chunk_len - 1`` steps per env; these
 held-back steps are not counted by ``len``.
+
+Why the buffer numbers online episodes: a collector's ``("collector", "traj_ids")`` start at 0,
+so the collector built after a resume would reuse ids of episodes already stored (two episodes
+with one id in neighbouring rows would be sampled as one). Collector ids are offset by the
+first id not yet used when the buffer was restored, which its ``state_dict`` carries.
 """
 
 from __future__ import annotations
@@ -193,6 +198,8 @@ class OfflineOnlineBuffer:
         self._online: ReplayBuffer | None = None
         self._n_envs: int | None = None
         self._pending: TensorDictBase | None = None
+        self._next_episode = 0  # first online episode id not used yet
+        self._episode_base = 0  # added to the current collector's trajectory ids
 
     def _prepare_offline(self, offline: TensorDictBase) -> TensorDictBase:
         chunk = offline.get("action_chunk", default=None)
@@ -259,8 +266,9 @@ class OfflineOnlineBuffer:
     def extend(self, td: TensorDictBase) -> None:
         """Adds a collector batch ``[n_envs, T]`` (or ``[T]`` for one env) to the online part.
 
-        Episode ids are read from ``"episode"`` or, when absent, from the collector's
-        ``("collector", "traj_ids")``; they must differ between consecutive episodes of one env.
+        Episode ids are read from ``"episode"`` (they must then differ between consecutive
+        episodes of one env) or, when absent, from the collector's ``("collector", "traj_ids")``,
+        offset so that a collector built after :meth:`load_state_dict` starts new ids.
         Only the stored TED entries are kept. The number of envs must stay the same across calls.
         With ``chunk_len``, the last ``chunk_len - 1`` steps of each env are held back until the
         next call (see the module docstring).
@@ -289,9 +297,13 @@ class OfflineOnlineBuffer:
     def _prepare_online(self, td: TensorDictBase) -> TensorDictBase:
         episode = td.get("episode", default=None)
         if episode is None:
-            episode = td.get(_COLLECTOR_TRAJ_KEY, default=None)
-        if episode is None:
-            raise KeyError("The online batch has neither 'episode' nor ('collector', 'traj_ids').")
+            traj = td.get(_COLLECTOR_TRAJ_KEY, default=None)
+            if traj is None:
+                raise KeyError(
+                    "The online batch has neither 'episode' nor ('collector', 'traj_ids')."
+                )
+            episode = traj + self._episode_base
+        self._next_episode = max(self._next_episode, int(episode.max()) + 1)
         out = TensorDict({}, batch_size=td.batch_size)
         for key in self._step_keys:
             value = episode.reshape(td.batch_size) if key == "episode" else td.get(key, None)
@@ -318,12 +330,15 @@ class OfflineOnlineBuffer:
             "online": None if self._online is None else self._online.state_dict(),
             "n_envs": self._n_envs,
             "pending": self._pending,
+            "next_episode": self._next_episode,
             "generator": None if self._generator is None else self._generator.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
         """Restores what :meth:`state_dict` saved (into a buffer built with the same arguments)."""
         self._n_envs, self._pending = state["n_envs"], state["pending"]
+        # The collector that follows a restore numbers its trajectories from 0 again.
+        self._next_episode = self._episode_base = state["next_episode"]
         if state["online"] is not None:
             online = self._online_buffer(self._n_envs)
             online.load_state_dict(state["online"])

@@ -66,6 +66,8 @@ class RebuildOnError(EnvBase):
         self.full_done_spec = self.env.full_done_spec.clone()
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        # A shallow copy: a SerialEnv passes its own tensordict, which _reset must not return.
+        tensordict = None if tensordict is None else tensordict.copy()
         return self.env.reset(tensordict, **kwargs).set("env_error", self._flag(False))
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:

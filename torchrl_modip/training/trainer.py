@@ -84,6 +84,7 @@ from torchrl_modip.training.outputs import (
     write_results,
 )
 from torchrl_modip.training.schedules import LinearSchedule
+from torchrl_modip.training.timing import Timer, due
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
 _EVAL_SEED_OFFSET = 10_000  # eval envs never share seeds with the collection envs
@@ -98,9 +99,6 @@ class TrainState:
     env_steps: int = 0  # online env steps collected
     updates: int = 0  # online updates done: t of beta(t) and lambda(t)
     update_credit: float = 0.0  # fractional updates carried to the next batch
-    next_episode: int = 0  # first online episode id of the next collector
-    next_eval: int = 0  # env step of the next evaluation
-    next_checkpoint: int = 0  # env step of the next checkpoint
     skipped_updates: int = 0  # updates skipped for a non-finite loss or gradient, all stages
     env_errors: int = 0  # collection env steps that raised (env rebuilt, episode truncated)
     bc_eval: dict | None = None
@@ -160,28 +158,6 @@ class _StopSignals:
     def __exit__(self, *exc) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
-
-
-class _Timer:
-    """Accumulates wall time of ``with timer("name"):`` blocks into a dict."""
-
-    def __init__(self, store: dict):
-        self.store = store
-
-    def __call__(self, name: str):
-        timer = self
-
-        class _Block:
-            def __enter__(self):
-                self.start = time.perf_counter()
-
-            def __exit__(self, *exc):
-                timer.add(name, time.perf_counter() - self.start)
-
-        return _Block()
-
-    def add(self, name: str, seconds: float) -> None:
-        self.store[name] = self.store.get(name, 0.0) + seconds
 
 
 class MODIPTrainer:
@@ -277,8 +253,6 @@ class MODIPTrainer:
         self.eval_env.append_transform(self.eval_planner.make_primer())
 
         self.state = TrainState(stage="model" if cfg.offline.pretrain else "bc")
-        self.state.next_eval = cfg.eval.every
-        self.state.next_checkpoint = cfg.checkpoint_every
         if ckpt is not None:
             self._load(ckpt)
             if self.state.stage == "done" and self.state.env_steps < cfg.online.total_steps:
@@ -288,7 +262,7 @@ class MODIPTrainer:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_config(cfg, self.run_dir)
             self.logger = make_logger(cfg, self.run_dir)
-        self.timer = _Timer(self.state.timings)
+        self.timer = Timer(self.state.timings)
         self._stop = _StopSignals()
         self._nonfinite_streak = 0  # consecutive skipped updates (not checkpointed)
 
@@ -363,6 +337,12 @@ class MODIPTrainer:
             128 + self._stop.signum,
         )
 
+    def _record(self, logs: dict[str, list], metrics: dict) -> None:
+        """Keep an update's metrics for the next log line and count a skipped update."""
+        self._count_skipped(metrics)
+        for key, value in metrics.items():
+            logs[key].append(value)
+
     def _count_skipped(self, metrics: dict) -> None:
         """Count an update whose model or policy step was skipped as non-finite; stop after
         ``optim.max_nonfinite`` in a row, without saving, so the last checkpoint is one from
@@ -401,19 +381,18 @@ class MODIPTrainer:
             while state.stage_step < steps:
                 with self.timer(f"{stage}_pretrain_s"):
                     metrics = update(self.buffer.sample(0).to(self.device))
-                self._count_skipped(metrics)
+                self._record(logs, metrics)
                 state.stage_step += 1
                 bar.update()
-                for key, value in metrics.items():
-                    logs[key].append(value)
-                if state.stage_step % cfg.log_every == 0 or state.stage_step == steps:
+                before, end = state.stage_step - 1, state.stage_step == steps
+                if end or due(before, state.stage_step, cfg.log_every):
                     means = _mean(logs)
                     self._log(f"pretrain_{stage}", means, state.stage_step)
                     bar.set_postfix(loss=f"{sum(means.values()):.3f}")
                     logs.clear()
-                if state.stage_step % cfg.checkpoint_every == 0 and state.stage_step < steps:
-                    self.save()
-                if state.stage_step < steps:
+                if not end:
+                    if due(before, state.stage_step, cfg.checkpoint_every):
+                        self.save()
                     self._stop_if_signalled()
 
     def _eval_bc(self) -> None:
@@ -430,14 +409,17 @@ class MODIPTrainer:
         self.state.history.append(entry)
 
     def _online(self) -> None:
+        """Collect a batch with the planner, store it, update, then log / evaluate / checkpoint
+        where their cadence falls inside the batch (TD-MPC2's online loop, with
+        ``online.frames_per_batch`` env steps between update rounds)."""
         cfg, state = self.cfg, self.state
         self._build_distill_loss()
-        remaining = cfg.online.total_steps - state.env_steps
-        if remaining <= 0:
+        if state.env_steps >= cfg.online.total_steps:
             return
         collector, planner = self._make_collector()
-        timing = _PlanTimer(planner)  # sees the in-process planner only (sync collection)
+        untime_planner = self.timer.time_calls(planner, "planning_s")  # in-process (sync) only
         collector.sync(state.updates)
+        batches = iter(collector)
         logs: dict[str, list] = defaultdict(list)
         bar = tqdm(
             total=cfg.online.total_steps,
@@ -446,67 +428,68 @@ class MODIPTrainer:
             unit="step",
             disable=not cfg.progress,
         )
-        next_log = (state.env_steps // cfg.log_every + 1) * cfg.log_every
-        first_episode = state.next_episode
-        collect_start = time.perf_counter()
         try:
-            for batch in collector:
-                collect_s = time.perf_counter() - collect_start
-                self.timer.add("collection_s", collect_s)
-                frames = batch.numel()
-                traj = batch.get(("collector", "traj_ids"))
-                batch.set("episode", traj + first_episode)
-                state.next_episode = max(state.next_episode, int(traj.max()) + first_episode + 1)
-                self.buffer.extend(batch.cpu())
-                state.env_steps += frames
-                bar.update(frames)
-                logs["time/env_steps_per_s"].append(frames / max(collect_s, 1e-9))
-                logs["staleness_updates"].append(collector.staleness(batch, state.updates))
-                if collector.kind == "sync":
-                    logs["time/planning_ms_per_step"].append(
-                        timing.pop_ms_per_call() / cfg.online.num_envs
-                    )
-                self._log_episodes(batch, logs)
-                state.env_errors += int(batch.get(("next", "env_error")).sum())
-
-                state.update_credit += cfg.online.updates_per_step * frames
-                n_updates = int(state.update_credit)
-                state.update_credit -= n_updates
-                with self.timer("finetune_s"):
-                    update_start = time.perf_counter()
+            while state.env_steps < cfg.online.total_steps:
+                start = time.perf_counter()
+                batch = next(batches)
+                self.timer.add("collection_s", time.perf_counter() - start, batch.numel())
+                before = state.env_steps
+                self._store(batch, logs)
+                n_updates = self._updates_due(batch.numel())
+                with self.timer("finetune_s", n_updates):
                     for _ in range(n_updates):
-                        metrics = self._online_update()
-                        self._count_skipped(metrics)
-                        for key, value in metrics.items():
-                            logs[key].append(value)
-                    if n_updates:
-                        logs["time/updates_per_s"].append(
-                            n_updates / (time.perf_counter() - update_start)
-                        )
+                        self._record(logs, self._online_update())
                 collector.sync(state.updates)
-                if state.env_steps >= next_log or state.env_steps >= cfg.online.total_steps:
-                    logs["skipped_updates"] = [state.skipped_updates]
-                    logs["env_errors"] = [state.env_errors]
-                    self._log("train", _mean(logs), state.env_steps)
+                bar.update(state.env_steps - before)
+
+                end = state.env_steps >= cfg.online.total_steps
+                if end or due(before, state.env_steps, cfg.log_every):
+                    self._log("train", self._train_metrics(logs), state.env_steps)
                     logs.clear()
-                    next_log = (state.env_steps // cfg.log_every + 1) * cfg.log_every
-                if state.env_steps >= state.next_eval or state.env_steps >= cfg.online.total_steps:
+                if end or due(before, state.env_steps, cfg.eval.every):
                     self._eval_online()
-                    state.next_eval = (state.env_steps // cfg.eval.every + 1) * cfg.eval.every
-                done = state.env_steps >= cfg.online.total_steps
-                if state.env_steps >= state.next_checkpoint and not done:
-                    self.save()
-                    state.next_checkpoint = (
-                        state.env_steps // cfg.checkpoint_every + 1
-                    ) * cfg.checkpoint_every
-                if done:
-                    break
-                self._stop_if_signalled()
-                collect_start = time.perf_counter()
+                if not end:
+                    if due(before, state.env_steps, cfg.checkpoint_every):
+                        self.save()
+                    self._stop_if_signalled()
         finally:
             bar.close()
             collector.shutdown()
-            timing.remove()
+            untime_planner()
+
+    def _store(self, batch: TensorDictBase, logs: dict[str, list]) -> None:
+        """Add a collector batch to the online buffer and count its steps, episodes, errors."""
+        self.buffer.extend(batch.cpu())
+        self.state.env_steps += batch.numel()
+        self.state.env_errors += int(batch.get(("next", "env_error")).sum())
+        logs["staleness_updates"].append(OnlineCollector.staleness(batch, self.state.updates))
+        done = batch.get(("next", "done")).squeeze(-1)
+        returns = batch.get(("next", "episode_reward"))[done]
+        logs["collect_return"].extend(returns.flatten().tolist())
+        logs["episodes_done"].append(float(done.sum()))
+
+    def _updates_due(self, frames: int) -> int:
+        """``updates_per_step`` updates per env step; fractions carry to the next batch."""
+        self.state.update_credit += self.cfg.online.updates_per_step * frames
+        n_updates = int(self.state.update_credit)
+        self.state.update_credit -= n_updates
+        return n_updates
+
+    def _train_metrics(self, logs: dict[str, list]) -> dict[str, float]:
+        """Means of the updates' metrics since the last log line, the run's counters, and the
+        loop's rates from the timer's window."""
+        metrics = _mean(logs)
+        metrics.update(skipped_updates=self.state.skipped_updates, env_errors=self.state.env_errors)
+        window = self.timer.window()
+        for key, name in (("env_steps_per_s", "collection_s"), ("updates_per_s", "finetune_s")):
+            seconds, count = window.get(name, (0.0, 0))
+            if count:
+                metrics[f"time/{key}"] = count / max(seconds, 1e-9)
+        planning_s, _ = window.get("planning_s", (0.0, 0))
+        steps = window.get("collection_s", (0.0, 0))[1]
+        if planning_s and steps:  # the planner's time per env step (several envs share a call)
+            metrics["time/planning_ms_per_step"] = 1e3 * planning_s / steps
+        return metrics
 
     # ------------------------------------------------------------------ updates
     def _model_update(self, batch: TensorDictBase) -> dict[str, float]:
@@ -649,14 +632,6 @@ class MODIPTrainer:
             if math.isfinite(value):
                 self.logger.log_scalar(f"{prefix}/{key}", value, step=step)
 
-    def _log_episodes(self, batch: TensorDictBase, logs: dict[str, list]) -> None:
-        """Training-episode returns of episodes that ended in this batch."""
-        done = batch.get(("next", "done")).squeeze(-1)
-        if "episode_reward" in batch.get("next").keys():
-            for ret in batch.get(("next", "episode_reward"))[done].flatten().tolist():
-                logs["collect_return"].append(ret)
-        logs["episodes_done"].append(float(done.sum()))
-
     def _results(self) -> dict:
         cfg, state = self.cfg, self.state
         last = state.history[-1] if state.history else {}
@@ -693,36 +668,12 @@ class MODIPTrainer:
         self.model_optim.load_state_dict(ckpt["model_optim"])
         self.policy_optim.load_state_dict(ckpt["policy_optim"])
         saved = dict(ckpt["state"])
-        self.state = TrainState(**saved)
+        # Checkpoints from before the loop kept "next ..." counters; episode ids are the buffer's.
+        ckpt["buffer"].setdefault("next_episode", saved.get("next_episode", 0))
+        known = {f.name for f in dataclasses.fields(TrainState)}
+        self.state = TrainState(**{k: v for k, v in saved.items() if k in known})
         self.buffer.load_state_dict(ckpt["buffer"])
         set_rng_state(ckpt["rng"])
-
-
-class _PlanTimer:
-    """Forward hooks measuring the planner's time per call (single-process collection)."""
-
-    def __init__(self, planner: torch.nn.Module):
-        self.total, self.calls, self._start = 0.0, 0, 0.0
-        self._handles = [
-            planner.register_forward_pre_hook(self._pre),
-            planner.register_forward_hook(self._post),
-        ]
-
-    def _pre(self, *args) -> None:
-        self._start = time.perf_counter()
-
-    def _post(self, *args) -> None:
-        self.total += time.perf_counter() - self._start
-        self.calls += 1
-
-    def pop_ms_per_call(self) -> float:
-        value = 1e3 * self.total / max(self.calls, 1)
-        self.total, self.calls = 0.0, 0
-        return value
-
-    def remove(self) -> None:
-        for handle in self._handles:
-            handle.remove()
 
 
 def _mean(logs: dict[str, list]) -> dict[str, float]:
