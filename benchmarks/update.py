@@ -39,6 +39,16 @@ SIZES = {  # the presets' network and batch sizes (configs/preset/*.yaml, config
 }
 
 
+def load_dataset(root: str):
+    """The benchmark's hopper dataset (100 random-policy episodes), recorded on first use."""
+    dataset_id = "bench/hopper/random-v0"
+    try:
+        return load_minari(dataset_id, root=root)
+    except DatasetError:  # first run: record it
+        collect("hopper", dataset_id, 100, root=root, seed=0)
+        return load_minari(dataset_id, root=root)
+
+
 def make_trainer(size: str, dataset, run_dir: str, before: bool) -> MODIPTrainer:
     s = SIZES[size]
     cfg = TrainConfig.from_dict(
@@ -81,13 +91,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     keep_freed_memory()
-    dataset_id = "bench/hopper/random-v0"
-    try:
-        dataset = load_minari(dataset_id, root=args.root)
-    except DatasetError:  # first run: record it
-        collect("hopper", dataset_id, 100, root=args.root, seed=0)
-        dataset = load_minari(dataset_id, root=args.root)
-
+    dataset = load_dataset(args.root)
     trainers = {
         name: make_trainer(args.size, dataset, f"{args.root}/run_{name}", name == "before")
         for name in ("now", "before")
