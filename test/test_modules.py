@@ -145,6 +145,37 @@ def test_diffusion_bc_loss_trains_denoiser():
     assert all(p.grad is not None for p in policy.parameters())
 
 
+def test_diffusion_follows_a_condition_that_varies_little():
+    """A SimNorm latent varies by a few hundredths across states (~0.07 per dim on scripted
+    Lift): the DP must still act on it. Without the condition's standardisation it did not."""
+    torch.manual_seed(0)
+    dp = DiffusionChunkPolicy(8, 1, chunk=1, hidden=32, blocks=1, emb_dim=16, dropout=0.0)
+    opt = torch.optim.Adam(dp.parameters(), lr=3e-4)
+    for _ in range(300):
+        sign = torch.randint(2, (64, 1)) * 2.0 - 1
+        cond = 0.2 + 0.02 * sign.expand(64, 8)  # +-0.02 around a 5-simplex's mean
+        loss = dp.bc_loss(cond, 0.8 * sign[:, :, None])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    sign = torch.tensor([[-1.0], [1.0]]).repeat(50, 1)
+    samples = dp.sample_chunks(0.2 + 0.02 * sign.expand(100, 8), 4).flatten(1)
+    assert ((samples > 0) == (sign > 0)).float().mean() > 0.95  # 0.75 unstandardised
+
+
+def test_diffusion_loads_checkpoints_from_before_cond_norm():
+    dp = _small_dp()
+    dp.bc_loss(torch.randn(16, 7) + 3, torch.rand(16, 4, ACT))  # moves the running statistics
+    fresh = _small_dp()
+    fresh.load_state_dict(dp.state_dict())
+    torch.testing.assert_close(fresh.cond_norm.running_mean, dp.cond_norm.running_mean)
+    legacy = {k: v for k, v in dp.state_dict().items() if not k.startswith("cond_norm.")}
+    old = _small_dp()
+    old.load_state_dict(legacy)  # strict: no missing keys
+    assert isinstance(old.cond_norm, torch.nn.Identity)  # trained on the raw condition
+    assert "cond_norm.running_mean" not in old.state_dict()
+
+
 # ----------------------------------------------------------------------------- actors
 SMALL_ACTORS = [
     (make_diffusion_actor, {"hidden": 32, "blocks": 1, "emb_dim": 16}),
