@@ -33,5 +33,7 @@ setup(
         "test": ["pytest>=8", "ruff>=0.6"],
         # TorchRL's TensorboardLogger, MLFlowLogger (SQLite store) and WandbLogger (offline ok)
         "loggers": ["tensorboard>=2.20,<3", "mlflow>=3.10,<4", "wandb>=0.31,<0.32"],
+        # online.collector=ray: TorchRL's RayCollector (ray 2.61.0 measured with torch 2.13.0)
+        "ray": ["ray==2.61.0"],
     },
 )

@@ -87,7 +87,8 @@ online:
   total_steps: 1000000   # [C] env steps of online fine-tuning (Table 1: 10^6)
   frames_per_batch: 1000 # [ours] env steps per collector batch (updates run after each batch)
   num_envs: 1            # [ours] envs stepped in one process, planned for in one batched call
-  collector: sync        # sync: collect, then update | async: a worker collects while the learner updates
+  collector: sync        # sync: collect, then update | async: a worker collects while the learner updates | ray: one Ray actor per env
+  ray_address: null      # collector=ray: null starts a local Ray; auto or host:port joins a running cluster
   updates_per_step: 1.0  # [TD-MPC2] gradient updates per env step
   online_capacity: 1000000  # [TD-MPC2] online buffer size
 

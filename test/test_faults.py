@@ -5,6 +5,7 @@ run directories. Each test injects the fault into a tiny real run (test_training
 from __future__ import annotations
 
 import errno
+import importlib.util
 import shutil
 import signal
 import subprocess
@@ -255,7 +256,16 @@ def test_env_error_in_trainer_truncates_and_continues(minari_root, tmp_path, mon
     assert int(float(logged.read_text().splitlines()[-1].split(",")[1])) == trainer.state.env_errors
 
 
-@pytest.mark.parametrize("kind", ["sync", "async"])
+RAY = pytest.param(
+    "ray",
+    marks=[
+        pytest.mark.slow,
+        pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs Ray"),
+    ],
+)
+
+
+@pytest.mark.parametrize("kind", ["sync", "async", RAY])
 def test_env_error_in_collector_ends_episode(kind):
     policy = TensorDictModule(
         nn.Sequential(nn.Linear(11, 3), nn.Tanh()), ["observation"], ["action"]
@@ -264,7 +274,7 @@ def test_env_error_in_collector_ends_episode(kind):
         kind, [partial(crashing_hopper, 5)], policy, frames_per_batch=12, total_frames=24
     )
     try:
-        batch = torch.cat(list(collector), 0)
+        batch = torch.cat([b.reshape(-1) for b in collector], 0)  # ray: [1, T] batches
     finally:
         collector.shutdown()
     error = batch.get(("next", "env_error")).squeeze(-1)

@@ -72,6 +72,7 @@ SAFE_ON_RESUME = (
     "logger",
     "progress",
     "task.dataset_root",
+    "online.ray_address",
 )
 # Keys that say which run to continue, and the config key each config-group choice sets.
 RUN_SELECTORS = ("resume", "run_dir", "runs_root")

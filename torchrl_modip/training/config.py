@@ -161,7 +161,8 @@ class OnlineConfig:
     total_steps: int = 1_000_000
     frames_per_batch: int = 1000
     num_envs: int = 1
-    collector: Literal["sync", "async"] = "sync"
+    collector: Literal["sync", "async", "ray"] = "sync"
+    ray_address: str | None = None  # collector=ray: None starts a local Ray; "auto", "host:port"
     updates_per_step: float = 1.0
     online_capacity: int = 1_000_000
 

@@ -622,6 +622,7 @@ class MODIPTrainer:
             storing_device="cpu",
             # The primer already resets the warm start; no InitTracker needed.
             auto_register_policy_transforms=False,
+            ray_address=cfg.online.ray_address,  # read by online.collector=ray only
         )
         return OnlineCollector(cfg.online.collector, env_fns, planner, **kwargs), planner
 
