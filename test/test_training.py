@@ -3,6 +3,7 @@ kitchen envs, datasets recorded in the test), every ablation switch, and load_po
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import os
@@ -16,6 +17,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
+from torchrl_modip.data import DatasetError
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.nn import Mish
 from torchrl_modip.planners import DPGuidedMPPIPlanner
@@ -26,6 +28,7 @@ from torchrl_modip.training import (
     LinearSchedule,
     MODIPTrainer,
     TrainConfig,
+    ensure_task_dataset,
     load_checkpoint,
     load_policy,
     make_task_env,
@@ -157,6 +160,28 @@ def test_every_task_config_is_valid(task):
 def test_lambda_schedule_app_c():
     lam = LinearSchedule(1.0, 0.0, 200_000)
     assert lam(0) == 1.0 and lam(100_000) == pytest.approx(0.5) and lam(10**7) == 0.0
+
+
+# ---------------------------------------------------------------------------- datasets
+def test_missing_default_dataset_is_recorded_once(tmp_path, capsys):
+    """The task's absent default dataset is recorded locally (collect_policy, collect_episodes)
+    and reused by the next call; a dataset the user named is never replaced."""
+    task = dataclasses.replace(
+        TrainConfig().task,
+        dataset_root=str(tmp_path),
+        download=False,
+        collect_episodes=2,
+        max_episode_steps=20,
+    )
+    local, data = ensure_task_dataset(task, seed=0)
+    assert local.dataset == "local/hopper/random2-v0" and local.dataset_kind == "minari"
+    assert int(data.get("episode").unique().numel()) == 2
+    assert "recording 2 episodes" in capsys.readouterr().out
+    again, same = ensure_task_dataset(task, seed=0)
+    assert again == local and torch.equal(same.get("action"), data.get("action"))
+    assert "using local dataset local/hopper/random2-v0" in capsys.readouterr().out
+    with pytest.raises(DatasetError, match="not found"):
+        ensure_task_dataset(task, explicit=True)
 
 
 # ---------------------------------------------------------------------------- checkpoints

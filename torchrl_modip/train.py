@@ -24,17 +24,13 @@ with it are applied when they are safe to change in a running run (:data:`SAFE_O
 budgets, evaluation, cadence, logging); any other changed key is refused by name.
 
 No network, no data: when the task's *default* dataset is absent and cannot be downloaded, the
-run says so in one line and records a local Minari dataset with ``torchrl_modip.collect``
-(``task.collect_policy`` - ``random`` by default, or a checkpoint of a trained agent - for
-``task.collect_episodes`` episodes) as ``local/<task>/<policy><episodes>-v0``, reused by later
-runs. A dataset named on the command line (``task.dataset=...``) is never replaced: if it is
-missing, that is the error.
+run records a local one (:func:`~torchrl_modip.training.ensure_task_dataset`). A dataset named
+on the command line (``task.dataset=...``) is never replaced: if it is missing, that is the error.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import socket
 import sys
 from collections.abc import Sequence
 
@@ -48,15 +44,13 @@ from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import (
     ConfigError,
     MODIPTrainer,
     TrainConfig,
-    dataset_is_absent,
-    load_task_dataset,
+    ensure_task_dataset,
 )
 from torchrl_modip.training.checkpoint import load_checkpoint_or_previous
 from torchrl_modip.training.outputs import CHECKPOINT, PREVIOUS_CHECKPOINT, resolve_run_dir
@@ -191,73 +185,6 @@ def prepare(data: dict, overrides: Sequence[str]) -> TrainConfig:
     return cfg
 
 
-def local_dataset_id(cfg: TrainConfig) -> str:
-    """Minari id of the dataset recorded when the task's own is unavailable."""
-    tag = "random" if cfg.task.collect_policy == "random" else "agent"
-    return f"local/{cfg.task.name}/{tag}{cfg.task.collect_episodes}-v0"
-
-
-def _hub_reachable(host: str = "huggingface.co") -> bool:
-    """Whether Minari's remote (Hugging Face) resolves: skips a download that would only retry."""
-    try:
-        socket.getaddrinfo(host, 443)
-    except OSError:
-        return False
-    return True
-
-
-def ensure_dataset(cfg: TrainConfig, *, explicit: bool = False):
-    """``(cfg, dataset)``: the task's dataset, or a locally recorded one (see module doc).
-
-    ``explicit``: the dataset was named by the user, so a missing one is an error (recording a
-    random-policy dataset in its place would train on data nobody asked for).
-    """
-    task = cfg.task
-    try:
-        return cfg, load_task_dataset(dataclasses.replace(task, download=False))
-    except DatasetError as err:
-        if not dataset_is_absent(err):
-            raise
-        missing = err
-    if task.download and task.dataset_kind == "minari" and _hub_reachable():
-        try:
-            return cfg, load_task_dataset(task)
-        except DatasetError as err:
-            if not dataset_is_absent(err):
-                raise
-            missing = err
-    if explicit or not task.make_if_missing:
-        raise missing
-    local = cfg.replace(
-        **{
-            "task.dataset": local_dataset_id(cfg),
-            "task.dataset_kind": "minari",
-            "task.download": False,
-        }
-    )
-    try:
-        data = load_task_dataset(local.task)
-        print(f"{task.dataset} is not available; using local dataset {local.task.dataset}.")
-        return local, data
-    except DatasetError as err:
-        if not dataset_is_absent(err):
-            raise
-    print(
-        f"{task.dataset} is not available locally and cannot be downloaded: recording "
-        f"{task.collect_episodes} episodes with policy={task.collect_policy} as "
-        f"{local.task.dataset} (torchrl_modip.collect)."
-    )
-    collect(
-        task.name,
-        local.task.dataset,
-        task.collect_episodes,
-        policy=task.collect_policy,
-        seed=cfg.seed,
-        root=task.dataset_root,
-    )
-    return local, load_task_dataset(local.task)
-
-
 def run(cfg: TrainConfig, overrides: Sequence[str]) -> int:
     """Train one prepared job; 0, or 2 after one ``error:`` line."""
     try:
@@ -265,7 +192,8 @@ def run(cfg: TrainConfig, overrides: Sequence[str]) -> int:
             trainer = MODIPTrainer(cfg)
         else:
             explicit = bool({"task.dataset", "task.dataset_kind"} & set(override_keys(overrides)))
-            cfg, dataset = ensure_dataset(cfg, explicit=explicit)
+            task, dataset = ensure_task_dataset(cfg.task, seed=cfg.seed, explicit=explicit)
+            cfg = dataclasses.replace(cfg, task=task)
             trainer = MODIPTrainer(cfg, dataset=dataset)
     except USER_ERRORS as err:
         return _error(err)

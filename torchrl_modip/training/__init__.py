@@ -9,7 +9,13 @@ back into an acting TorchRL policy), :func:`evaluate`, :func:`save_checkpoint` /
 from torchrl_modip.training.agent import MODIPAgent, load_agent, load_policy
 from torchrl_modip.training.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_modip.training.config import ConfigError, TrainConfig
-from torchrl_modip.training.datasets import dataset_is_absent, load_task_dataset, make_task_env
+from torchrl_modip.training.datasets import (
+    dataset_is_absent,
+    ensure_task_dataset,
+    load_task_dataset,
+    local_dataset_id,
+    make_task_env,
+)
 from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.schedules import LinearSchedule
 from torchrl_modip.training.trainer import MODIPTrainer, TrainState, train
@@ -23,11 +29,13 @@ __all__ = [
     "TrainConfig",
     "TrainState",
     "dataset_is_absent",
+    "ensure_task_dataset",
     "evaluate",
     "load_agent",
     "load_checkpoint",
     "load_policy",
     "load_task_dataset",
+    "local_dataset_id",
     "make_task_env",
     "save_checkpoint",
     "train",
