@@ -190,10 +190,10 @@ def test_task_table():
         "square": 400,
     }
     assert {t for t, info in TASKS.items() if info.sparse} == set(KITCHEN + ROBOSUITE)
-    assert {info.dataset_kind for t, info in TASKS.items() if t in ROBOSUITE} == {"robomimic"}
+    assert {info.dataset_kind for t, info in TASKS.items() if t in ROBOSUITE} == {"robomimic_hdf5"}
     assert task_info("halfcheetah").default_dataset == "mujoco/halfcheetah/medium-v0"
     assert task_info("kitchen-mixed").default_dataset == "D4RL/kitchen/mixed-v2"
-    assert task_info("square").default_dataset == "robomimic/square/ph/low_dim_v15.hdf5"
+    assert task_info("square").default_dataset == "datasets/robomimic/square/ph/low_dim_v15.hdf5"
 
 
 @pytest.mark.parametrize("call", [make_env, task_info, obs_layout])

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import inspect
 import json
 import os
 from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -18,8 +20,10 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError
+from torchrl_modip.envs import TASKS
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.nn import Mish
+from torchrl_modip.objectives import MODIPLoss
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 from torchrl_modip.planners.fused import FusedLatentRollout
 from torchrl_modip.runtime import resolve_precision
@@ -35,8 +39,10 @@ from torchrl_modip.training import (
     save_checkpoint,
 )
 from torchrl_modip.training import checkpoint as checkpoint_mod
+from torchrl_modip.training import config as config_mod
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.collection import OnlineCollector
+from torchrl_modip.training.config import TaskConfig
 from torchrl_modip.training.trainer import _make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -150,10 +156,28 @@ def test_ablation_groups(ablation, check):
     assert check(cfg) and cfg.ablation == ablation
 
 
-@pytest.mark.parametrize("task", sorted(p.stem for p in (CONFIG_DIR / "task").glob("*.yaml")))
+@pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_task_config_is_valid(task):
+    """``task=<name>`` is the task's TaskConfig, its facts read from envs.TASKS."""
     cfg = compose_cfg(f"task={task}")
-    assert cfg.task.name == task
+    info = TASKS[task]
+    assert cfg.task == TaskConfig(name=task) and cfg.task.sparse == info.sparse
+    assert (cfg.task.dataset, cfg.task.dataset_kind, cfg.task.max_episode_steps) == (
+        info.default_dataset,
+        info.dataset_kind,
+        info.max_episode_steps,
+    )
+
+
+def test_config_of_an_earlier_version_still_loads():
+    """Checkpoints keep ``cfg.to_dict()``: a config saved with ``task.sparse`` (now a fact of the
+    task) loads when it agrees with the task and is refused by name when it does not."""
+    old = TrainConfig().to_dict()
+    old["task"]["sparse"] = False
+    assert TrainConfig.from_dict(old) == TrainConfig()
+    old["task"]["sparse"] = True
+    with pytest.raises(ConfigError, match=r"^task.sparse: task hopper has dense rewards"):
+        TrainConfig.from_dict(old)
 
 
 # ---------------------------------------------------------------------------- schedules
@@ -395,29 +419,53 @@ def test_multi_env_collection(minari_root, tmp_path):
     assert trainer.buffer.online_buffer is not None
 
 
-def _untagged_values(text: str) -> list[str]:
-    """Numeric entries of config.yaml's sections with no source tag on their line or section."""
-    tags = ("[D]", "[C]", "[TD-MPC2]", "[IDQL]", "[AFU]", "[ours]")
-    section_tagged, untagged = False, []
-    for line in text.splitlines():
-        if not line.startswith(" "):  # a section (or a top-level run setting)
-            section_tagged = any(tag in line for tag in tags)
-            continue
-        key, _, rest = line.strip().partition(":")
-        try:
-            float(rest.split("#")[0])
-        except ValueError:
-            continue
-        if not section_tagged and not any(tag in line for tag in tags):
-            untagged.append(key)
+SOURCE_TAGS = ("[D]", "[C]", "[TD-MPC2]", "[IDQL]", "[AFU]", "[ours]")
+
+
+def _untagged_defaults(*classes) -> list[str]:
+    """Numeric fields of config dataclasses whose definition line names no source."""
+    untagged = []
+    for cls in classes:
+        lines = inspect.getsource(cls).splitlines()
+        for f in dataclasses.fields(cls):
+            if isinstance(f.default, bool) or not isinstance(f.default, int | float):
+                continue
+            (line,) = [line for line in lines if line.strip().startswith(f"{f.name}:")]
+            if not any(tag in line for tag in SOURCE_TAGS):
+                untagged.append(f"{cls.__name__}.{f.name}")
     return untagged
 
 
+@dataclasses.dataclass
+class _Untagged:
+    steps: int = 5
+    rate: float = 0.5  # [ours]
+
+
 def test_every_numeric_default_names_its_source():
-    """config.yaml marks where each numeric value comes from (App. D, the paper's text, TD-MPC2,
-    IDQL, AFU or our choice), once, on its line or on its section's line."""
-    assert _untagged_values((CONFIG_DIR / "config.yaml").read_text()) == []
-    assert "denoising_steps" in _untagged_values("policy:\n  denoising_steps: 5\n")
+    """Each numeric default of the config sections says where it comes from (App. D, the
+    paper's text, TD-MPC2, IDQL, AFU or our choice) on its line in training/config.py, the one
+    place defaults are written (config.yaml only composes)."""
+    sections = [type(getattr(TrainConfig(), f.name)) for f in dataclasses.fields(TrainConfig)]
+    sections = [cls for cls in sections if dataclasses.is_dataclass(cls)]
+    assert len(sections) == 10 and _untagged_defaults(*sections) == []
+    assert _untagged_defaults(_Untagged) == ["_Untagged.steps"]
+    assert (
+        "[ours]" in inspect.getsource(config_mod).split("_COLLECT_EPISODES = ")[1].splitlines()[0]
+    )
+
+
+def test_config_yaml_only_composes():
+    """configs/ writes no default of its own: config.yaml is a defaults list, and the composed
+    config with the sizes presets left out is exactly TrainConfig()'s defaults."""
+    assert set(yaml.safe_load((CONFIG_DIR / "config.yaml").read_text())) == {"defaults"}
+    composed = compose_cfg("preset=paper").to_dict()
+    defaults = TrainConfig(preset="paper").to_dict()
+    paper = yaml.safe_load((CONFIG_DIR / "preset" / "paper.yaml").read_text())
+    assert {k: v for k, v in composed.items() if k not in paper} == {
+        k: v for k, v in defaults.items() if k not in paper
+    }
+    assert composed["loss"]["rho"] == 0.8 == inspect.signature(MODIPLoss).parameters["rho"].default
 
 
 def test_fast_update_path_learns_the_same(minari_root, tmp_path):

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -47,6 +47,7 @@ from torchrl.envs import (
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 __all__ = [
+    "DatasetKind",
     "KITCHEN_OBS_SLICES",
     "TASKS",
     "RobosuiteGymEnv",
@@ -57,6 +58,11 @@ __all__ = [
     "obs_layout",
     "task_info",
 ]
+
+
+# How a dataset is read: the loaders of torchrl_modip.data (load_minari, load_d4rl_hdf5,
+# load_robomimic_hdf5); a Minari id or an hdf5 path.
+DatasetKind = Literal["minari", "d4rl_hdf5", "robomimic_hdf5"]
 
 
 @dataclass(frozen=True)
@@ -73,7 +79,7 @@ class TaskInfo:
     env_id: str  # gymnasium id that make_gym_env builds
     sparse: bool
     max_episode_steps: int
-    dataset_kind: str  # "minari" | "robomimic"
+    dataset_kind: DatasetKind  # of default_dataset
     default_dataset: str
     obs_layout: tuple[tuple[str, int], ...]
     subtasks: tuple[str, ...] = ()
@@ -144,8 +150,9 @@ def _robosuite(name: str) -> TaskInfo:
         env_id=f"torchrl_modip/{env_name}-v0",
         sparse=True,
         max_episode_steps=_ROBOMIMIC_HORIZON,
-        dataset_kind="robomimic",
-        default_dataset=f"robomimic/{name}/ph/low_dim_v15.hdf5",
+        dataset_kind="robomimic_hdf5",
+        # relative to the working directory: where to put the file robomimic downloads
+        default_dataset=f"datasets/robomimic/{name}/ph/low_dim_v15.hdf5",
         obs_layout=(
             ("object", object_dim),
             ("robot0_eef_pos", 3),

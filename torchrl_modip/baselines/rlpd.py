@@ -48,9 +48,9 @@ interrupted env episode is marked truncated and a new one is reset with seed ``s
 from __future__ import annotations
 
 import csv
-import dataclasses
 import sys
 import time
+import typing
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -81,7 +81,7 @@ from torchrl_modip.behaviour import (
 from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.data import DatasetError
 from torchrl_modip.data.loaders import check_dataset_matches_env
-from torchrl_modip.envs import task_info
+from torchrl_modip.envs import DatasetKind
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
     rng_state,
@@ -100,7 +100,7 @@ USAGE = (
     "[hidden=[256,256]] [batch_size=256] [num_qvalue_nets=10] [num_min_q=2] "
     "[backup_entropy=true|false] [resume=false] [progress=true] [threads=1]"
 )
-DATASET_KINDS = ("minari", "d4rl_hdf5", "robomimic_hdf5")  # the loaders of torchrl_modip.data
+DATASET_KINDS = typing.get_args(DatasetKind)
 LOG_FIELDS = (
     "env_steps",
     "updates",
@@ -312,23 +312,14 @@ class Counters:
 
 def default_task(task: str, **overrides) -> TaskConfig:
     """The task's ``TaskConfig`` (its default dataset, loader, episode length and evaluation
-    episodes) with ``overrides``; never downloads, never records a fallback dataset."""
-    info = task_info(task)
+    episodes) with the ``overrides`` that are not None; never downloads, never records a
+    fallback dataset."""
     if overrides.get("dataset_kind") not in (None, *DATASET_KINDS):
         raise ValueError(
             f"dataset_kind must be one of {DATASET_KINDS}, got {overrides['dataset_kind']!r}"
         )
-    kind = "robomimic_hdf5" if info.dataset_kind == "robomimic" else info.dataset_kind
-    base = TaskConfig(
-        name=task,
-        dataset=info.default_dataset,
-        dataset_kind=kind,
-        sparse=info.sparse,
-        max_episode_steps=info.max_episode_steps,
-        download=False,
-        make_if_missing=False,
-    )
-    return dataclasses.replace(base, **{k: v for k, v in overrides.items() if v is not None})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    return TaskConfig(name=task, download=False, make_if_missing=False, **given)
 
 
 def _write_log(path: Path, rows: list[dict], *, append: bool = False) -> None:

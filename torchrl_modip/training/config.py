@@ -1,144 +1,210 @@
-"""The typed training configuration.
+"""The typed training configuration: the one source of every default.
 
-Hydra lives only in the entry points: they compose ``configs/`` into a plain dict and call
-:meth:`TrainConfig.from_dict` once. Every library call after that reads these frozen dataclasses,
-so a typo or an out-of-range value is reported once, up front, as one line naming the key.
-Defaults are those of ``configs/config.yaml``, whose comments give each value's source (App. D,
-TD-MPC2, IDQL, AFU or our choice); the presets in ``configs/preset`` shrink them.
+The dataclasses below are the schema. They are registered with Hydra's ConfigStore
+(:func:`register_configs`, run on import): ``modip_defaults`` holds every default and the group
+``task/`` one entry per task of ``envs.TASKS``; ``configs/config.yaml`` only composes them with
+the presets and ablations, which override. The entry points hand Hydra's composed dict to
+:meth:`TrainConfig.from_dict` once; every library call after that reads these frozen
+dataclasses, so a typo or an out-of-range value is reported once, up front, as one line naming
+the key. Typing is done here, not by OmegaConf, so that its messages are those one lines.
+
+Where a library class takes a value as a keyword argument (the world model's sizes, the actor's,
+the planner's settings, MODIPLoss's coefficients), its default is written in that class's
+signature and the field below reads it from there (:func:`_default`): one place for each value.
+Every numeric default names its source on its line (a test checks it): [D] the paper's
+Appendix D table, [C] the paper's text (App. C / Sec. 4), [TD-MPC2], [IDQL] or [AFU] their
+public code where the paper gives no value, [ours] our choice. The presets in ``configs/preset``
+shrink sizes and budgets.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from torchrl_modip.envs import TASKS
+from hydra.core.config_store import ConfigStore
+
+from torchrl_modip.envs import TASKS, DatasetKind, TaskInfo
+from torchrl_modip.modules import DiffusionChunkPolicy, GaussianChunkPolicy, LatentWorldModel
+from torchrl_modip.objectives import MODIPLoss
+from torchrl_modip.planners import DPGuidedMPPIPlanner
 
 
 class ConfigError(ValueError):
     """A bad configuration value; the message is one line naming the key and the problem."""
 
 
+def _default(owner: Any, name: str) -> Any:
+    """The default of ``owner``'s keyword argument ``name``: the library class is where the
+    value is written, the config field only names it."""
+    return inspect.signature(owner).parameters[name].default
+
+
+# Episodes recorded when a task's default dataset is missing (ensure_task_dataset): a random
+# policy's MuJoCo episodes end after a few dozen steps, kitchen and robosuite ones last 280-450.
+_COLLECT_EPISODES = {"mujoco": 300, "kitchen": 20, "robosuite": 20}  # [ours]
+
+
 @dataclass(frozen=True)
 class TaskConfig:
     """Which task, which offline data and how the env is run.
 
-    ``dataset_kind`` selects the loader: a Minari id (looked for in ``dataset_root`` or Minari's
-    default root), a D4RL hdf5 file or a Robomimic hdf5 file (``dataset`` is then a path).
+    The task's facts (env, dense or sparse reward, episode length, default dataset and its
+    loader) are ``envs.TASKS``'s; ``None`` fields take them from there. ``dataset_kind``
+    selects the loader: a Minari id (looked for in ``dataset_root`` or Minari's default root),
+    a D4RL hdf5 file or a Robomimic hdf5 file (``dataset`` is then a path).
+    ``max_episode_steps`` below the task's own length truncates episodes earlier.
+    When a Minari dataset is absent locally and cannot be downloaded, ``make_if_missing``
+    records one (:func:`~torchrl_modip.training.ensure_task_dataset`: behaviour
+    ``collect_policy``, ``collect_episodes`` episodes, default per suite ``_COLLECT_EPISODES``).
     """
 
     name: str = "hopper"
-    dataset: str = "mujoco/hopper/medium-v0"
-    dataset_kind: Literal["minari", "d4rl_hdf5", "robomimic_hdf5"] = "minari"
-    dataset_root: str | None = None
-    download: bool = True
-    sparse: bool = False
-    max_episode_steps: int = 1000
-    eval_episodes: int = 10
-    # What to do when a Minari dataset is absent locally and cannot be downloaded: record one
-    # with ``torchrl_modip.collect`` (behaviour ``collect_policy``, ``collect_episodes`` episodes).
+    dataset: str | None = None
+    dataset_kind: DatasetKind | None = None
+    dataset_root: str | None = None  # None: $MINARI_DATASETS_PATH or Minari's default root
+    download: bool = True  # try Minari's download when the dataset is not local
+    max_episode_steps: int | None = None
+    eval_episodes: int = 10  # [ours]
     make_if_missing: bool = True
     collect_policy: str = "random"
-    collect_episodes: int = 100
+    collect_episodes: int | None = None
+
+    def __post_init__(self):
+        info = self.info
+        facts = {
+            "dataset": info.default_dataset,
+            "dataset_kind": info.dataset_kind,
+            "max_episode_steps": info.max_episode_steps,
+            "collect_episodes": _COLLECT_EPISODES[info.suite],
+        }
+        for name, value in facts.items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+
+    @property
+    def info(self) -> TaskInfo:
+        """The task's facts (``envs.TASKS``)."""
+        if self.name not in TASKS:
+            raise ConfigError(f"task.name: unknown task {self.name!r} (known: {', '.join(TASKS)})")
+        return TASKS[self.name]
+
+    @property
+    def sparse(self) -> bool:
+        """Whether the task's reward is sparse (a fact of the task, not a setting)."""
+        return self.info.sparse
 
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Latent world model sizes (Appendix D: encoder 256, latent 50, MLP 512, SimNorm 5)."""
+    """Latent world model sizes (``mlp_dim`` also sizes the critic's heads)."""
 
-    latent_dim: int = 50
-    enc_dim: int = 256
-    mlp_dim: int = 512
-    simnorm_dim: int = 5
+    latent_dim: int = _default(LatentWorldModel, "latent_dim")  # [D]
+    enc_dim: int = _default(LatentWorldModel, "enc_dim")  # [D]
+    mlp_dim: int = _default(LatentWorldModel, "mlp_dim")  # [D] dynamics and reward MLPs
+    simnorm_dim: int = _default(LatentWorldModel, "simnorm_dim")  # [D]
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """The chunk policy: the diffusion policy, or the Gaussian MLP prior (Table 2 ablation)."""
+    """The actor: the diffusion policy, or the Gaussian MLP prior (Table 2 ablation)."""
 
     prior: Literal["diffusion", "mlp"] = "diffusion"
-    chunk: int = 4
-    denoising_steps: int = 5
-    hidden: int = 256
-    blocks: int = 3
-    dropout: float = 0.1
-    emb_dim: int = 256
-    mlp_dim: int = 512
+    chunk: int = _default(DiffusionChunkPolicy, "chunk")  # [D] action chunk size
+    denoising_steps: int = _default(DiffusionChunkPolicy, "denoising_steps")  # [IDQL] K
+    hidden: int = _default(DiffusionChunkPolicy, "hidden")  # [IDQL] LN-ResNet width
+    blocks: int = _default(DiffusionChunkPolicy, "blocks")  # [D]
+    dropout: float = _default(DiffusionChunkPolicy, "dropout")  # [D]
+    emb_dim: int = _default(DiffusionChunkPolicy, "emb_dim")  # [D] diffusion step embedding
+    mlp_dim: int = _default(GaussianChunkPolicy, "mlp_dim")  # [ours] TD-MPC2's MLP width
 
 
 @dataclass(frozen=True)
 class PlannerConfig:
-    """DP-guided MPPI (Appendix A/D). ``terminal`` and ``policy_only`` are Table 2 ablations."""
+    """DP-guided MPPI (Appendix A/D): every field but ``precision`` and ``compile`` is a keyword
+    argument of :class:`DPGuidedMPPIPlanner` of the same name, passed on by name
+    (``MODIPAgent.planner``), so a new planner setting is one field here.
 
-    horizon: int = 4
-    num_samples: int = 512
-    num_prior_samples: int = 24
-    num_elites: int = 64
-    iterations: int = 6
-    temperature: float = 0.01
-    min_std: float = 0.05
-    max_std: float = 2.0
-    terminal: Literal["value", "q", "none"] = "value"
-    policy_only: bool = False
-    exploration_std: float = 0.0
-    # Speed options of the planner implementation (same algorithm): bfloat16 autocast of the
-    # networks and torch.compile of the rollout; auto: both where they pay (runtime.fast_bfloat16).
+    ``terminal`` and ``policy_only`` are Table 2/3 ablations. ``precision`` and ``compile`` are
+    speed options of the implementation (same algorithm): bfloat16 autocast of the networks and
+    torch.compile of the rollout; ``auto``: both where they pay (``runtime.resolve_precision``).
+    """
+
+    horizon: int = _default(DPGuidedMPPIPlanner, "horizon")  # [D] execution horizon 1
+    num_samples: int = _default(DPGuidedMPPIPlanner, "num_samples")  # [D]
+    num_prior_samples: int = _default(DPGuidedMPPIPlanner, "num_prior_samples")  # [ours] N_pi
+    num_elites: int = _default(DPGuidedMPPIPlanner, "num_elites")  # [D]
+    iterations: int = _default(DPGuidedMPPIPlanner, "iterations")  # [D]
+    temperature: float = _default(DPGuidedMPPIPlanner, "temperature")  # [D]
+    min_std: float = _default(DPGuidedMPPIPlanner, "min_std")  # [TD-MPC2] std clamp
+    max_std: float = _default(DPGuidedMPPIPlanner, "max_std")  # [TD-MPC2]
+    terminal: Literal["value", "q", "none"] = _default(DPGuidedMPPIPlanner, "terminal")
+    policy_only: bool = _default(DPGuidedMPPIPlanner, "policy_only")
+    exploration_std: float = _default(DPGuidedMPPIPlanner, "exploration_std")  # [ours]
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
     compile: bool | Literal["auto"] = "auto"
+
+    def planner_kwargs(self) -> dict[str, Any]:
+        """The fields that are :class:`DPGuidedMPPIPlanner` keyword arguments, by name."""
+        kwargs = dataclasses.asdict(self)
+        del kwargs["precision"], kwargs["compile"]  # resolved to amp_dtype and compile
+        return kwargs
 
 
 @dataclass(frozen=True)
 class LossConfig:
-    """MODIPLoss coefficients (Appendix D). ``tau`` is the EMA rate of the target networks.
+    """MODIPLoss coefficients. ``tau`` is the EMA rate of the target networks.
 
-    The paper does not give the EMA rate; 0.01 is TD-MPC2's. ``policy_coupled_targets`` is the
-    Table 4 ablation (TD target through Q(z', pi(z')) instead of Eq. (9)). ``rho_means`` and
-    ``indicator_vs`` choose the reading of App. D's "gradient reduction rho" in Eqs. (13)–(14)
-    (``objectives.value_advantage_loss``; defaults: AFU's code, which learns the optimal value).
+    ``policy_coupled_targets`` is the Table 4 ablation (TD target through Q(z', pi(z')) instead
+    of Eq. (9)). ``rho_means`` and ``indicator_vs`` choose the reading of App. D's "gradient
+    reduction rho" in Eqs. (13)-(14) (``objectives.value_advantage_loss``; defaults: AFU's code,
+    which learns the optimal value).
     """
 
-    gamma: float = 0.99
-    rollout_coef: float = 0.99
-    consistency_coef: float = 4.0
-    reward_coef: float = 0.5
-    value_coef: float = 0.1
-    rho: float = 0.8
-    rho_means: Literal["kept", "reduced"] = "kept"
-    indicator_vs: Literal["target", "q"] = "target"
-    tau: float = 0.01
-    policy_coupled_targets: bool = False
+    gamma: float = _default(MODIPLoss, "gamma")  # [D]
+    rollout_coef: float = _default(MODIPLoss, "rollout_coef")  # [D]
+    consistency_coef: float = _default(MODIPLoss, "consistency_coef")  # [D]
+    reward_coef: float = _default(MODIPLoss, "reward_coef")  # [D]
+    value_coef: float = _default(MODIPLoss, "value_coef")  # [D]
+    rho: float = _default(MODIPLoss, "rho")  # [D] "gradient reduction"
+    rho_means: Literal["kept", "reduced"] = _default(MODIPLoss, "rho_means")  # [AFU]
+    indicator_vs: Literal["target", "q"] = _default(MODIPLoss, "indicator_vs")  # [AFU]
+    tau: float = 0.01  # [TD-MPC2] (the paper gives none)
+    policy_coupled_targets: bool = _default(MODIPLoss, "policy_coupled")
 
 
 @dataclass(frozen=True)
 class OptimConfig:
-    """Adam, lr 3e-4, batch 256, gradient-norm clipping 10 (Appendix D).
+    """Adam; gradient-norm clipping.
 
     ``sampler`` is how minibatch sequences are drawn within each replay part, which the paper
     does not say (it follows RLPD for the mixing only): ``episode`` (TD-MPC2, episode-uniform)
     or ``transition`` (RLPD, transition-uniform); see ``data.OfflineOnlineBuffer``.
+    ``precision``: autocast of the loss forwards (``auto`` as the planner's).
     """
 
-    lr: float = 3e-4
-    batch_size: int = 256
-    grad_clip: float = 10.0
-    sampler: Literal["episode", "transition"] = "episode"
-    precision: Literal["auto", "float32", "bfloat16"] = "auto"  # autocast of the loss forwards
-    max_nonfinite: int = 10  # consecutive updates with a non-finite loss/gradient before a stop
+    lr: float = 3e-4  # [D]
+    batch_size: int = 256  # [D]
+    grad_clip: float = 10.0  # [D]
+    sampler: Literal["episode", "transition"] = "episode"  # [TD-MPC2]
+    precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    max_nonfinite: int = 10  # [ours] consecutive non-finite (skipped) updates before a stop
 
 
 @dataclass(frozen=True)
 class ScheduleConfig:
     """beta(t) (online fraction of a minibatch) and lambda(t) (BC regulariser), App. C."""
 
-    beta0: float = 0.05
-    beta_final: float = 0.5
-    beta_steps: int = 200_000
-    lambda0: float = 1.0
-    lambda_final: float = 0.0
-    lambda_steps: int = 200_000
+    beta0: float = 0.05  # [D]
+    beta_final: float = 0.5  # [D]
+    beta_steps: int = 200_000  # [D]
+    lambda0: float = 1.0  # [D]
+    lambda_final: float = 0.0  # [D]
+    lambda_steps: int = 200_000  # [D]
 
 
 @dataclass(frozen=True)
@@ -150,27 +216,32 @@ class OfflineConfig:
     """
 
     pretrain: bool = True
-    model_steps: int = 100_000
-    bc_steps: int = 100_000
+    model_steps: int = 100_000  # [ours] world model + critic updates (the paper gives none)
+    bc_steps: int = 100_000  # [ours] DP behaviour-cloning updates
 
 
 @dataclass(frozen=True)
 class OnlineConfig:
-    """Online stage: planner-driven collection and mixed-replay updates."""
+    """Online stage: planner-driven collection and mixed-replay updates.
 
-    total_steps: int = 1_000_000
-    frames_per_batch: int = 1000
-    num_envs: int = 1
+    ``collector``: ``sync`` collects, then updates; ``async``: a worker collects while the
+    learner updates. ``num_envs`` envs are stepped in one process and planned for in one
+    batched call.
+    """
+
+    total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
+    frames_per_batch: int = 1000  # [ours] env steps per collector batch, then its updates
+    num_envs: int = 1  # [ours]
     collector: Literal["sync", "async"] = "sync"
-    updates_per_step: float = 1.0
-    online_capacity: int = 1_000_000
+    updates_per_step: float = 1.0  # [TD-MPC2] gradient updates per env step
+    online_capacity: int = 1_000_000  # [TD-MPC2] online buffer size
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """Deterministic evaluation on separate envs; ``episodes=None`` uses the task's count."""
 
-    every: int = 50_000
+    every: int = 50_000  # [ours] env steps between evaluations
     episodes: int | None = None
     modes: tuple[str, ...] = ("policy", "planner")
 
@@ -190,21 +261,25 @@ class TrainConfig:
     online: OnlineConfig = field(default_factory=OnlineConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     seed: int = 0
-    device: str = "cpu"
-    preset: str = "custom"
-    ablation: str = "none"
+    device: str = "cpu"  # cpu | cuda | cuda:N | mps
+    preset: str = "custom"  # set by the preset group (configs/preset)
+    ablation: str = "none"  # set by the ablation group (configs/ablation)
     logger: Literal["csv", "tensorboard", "mlflow", "wandb", "none"] = "csv"
-    runs_root: str = "runs"
-    run_dir: str | None = None
-    resume: bool = False
-    checkpoint_every: int = 50_000
-    log_every: int = 1000
-    progress: bool = True
+    runs_root: str = "runs"  # runs go to <runs_root>/<task>-<preset>-<ablation>-s<seed>/<time>
+    run_dir: str | None = None  # explicit run directory (also: which run resume=true continues)
+    resume: bool = False  # continue the latest (or run_dir's) run from its last checkpoint
+    checkpoint_every: int = 50_000  # env steps (offline: updates) between checkpoints
+    log_every: int = 1000  # env steps (offline: updates) between training-metric log lines
+    progress: bool = True  # tqdm progress bars
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """Build and validate; raises :class:`ConfigError` with one line on any bad value."""
-        cfg = _build(cls, data, "")
+        """Build and validate; raises :class:`ConfigError` with one line on any bad value.
+
+        ``data`` may be a config saved by an earlier version (a checkpoint's): keys that have
+        since become facts of the task are checked against them and dropped.
+        """
+        cfg = _build(cls, _upgrade(data), "")
         _check_ranges(cfg)
         return cfg
 
@@ -224,6 +299,27 @@ class TrainConfig:
                 raise ConfigError(f"{dotted}: unknown key")
             node[leaf] = value
         return TrainConfig.from_dict(data)
+
+
+def _upgrade(data: Any) -> Any:
+    """``data`` without the keys earlier versions wrote that are no longer settings.
+
+    ``task.sparse`` (before it was read from ``envs.TASKS``): accepted when it agrees with the
+    task, so old checkpoints resume; otherwise it is a contradiction, reported as one line.
+    """
+    task = data.get("task") if isinstance(data, dict) else None
+    if not isinstance(task, dict) or "sparse" not in task:
+        return data
+    task = dict(task)
+    sparse = task.pop("sparse")
+    info = TaskConfig(name=task.get("name", TaskConfig.name)).info
+    if sparse != info.sparse:
+        kind = "sparse" if info.sparse else "dense"
+        raise ConfigError(
+            f"task.sparse: task {info.name} has {kind} rewards (a fact of the task, not a "
+            f"setting), got {sparse!r}"
+        )
+    return {**data, "task": task}
 
 
 def _plain(obj: Any) -> Any:
@@ -372,11 +468,22 @@ def _check_ranges(cfg: TrainConfig) -> None:
             f"online.total_steps: must be a multiple of online.frames_per_batch "
             f"({cfg.online.frames_per_batch}), got {cfg.online.total_steps}"
         )
-    if cfg.task.name not in TASKS:
-        raise ConfigError(f"task.name: unknown task {cfg.task.name!r} (known: {', '.join(TASKS)})")
-    info = TASKS[cfg.task.name]
-    if cfg.task.sparse != info.sparse:
-        kind = "sparse" if info.sparse else "dense"
-        raise ConfigError(
-            f"task.sparse: task {info.name} has {kind} rewards, got {cfg.task.sparse}"
-        )
+
+
+def register_configs() -> None:
+    """Register the schema with Hydra's ConfigStore: ``modip_defaults`` (every default of
+    :class:`TrainConfig`) and the group ``task/`` (one entry per task of ``envs.TASKS``, its
+    facts filled in), which ``configs/config.yaml`` composes.
+
+    The nodes are plain dicts of the defaults, not the dataclasses: OmegaConf cannot type
+    ``Literal`` fields nor merge into frozen dataclasses, and :meth:`TrainConfig.from_dict`
+    types the composed dict with one-line messages. Hydra's struct mode still refuses any key
+    the schema lacks.
+    """
+    store = ConfigStore.instance()
+    store.store(name="modip_defaults", node=TrainConfig().to_dict())
+    for name in TASKS:
+        store.store(group="task", name=name, node=_plain(dataclasses.asdict(TaskConfig(name))))
+
+
+register_configs()
