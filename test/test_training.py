@@ -42,7 +42,7 @@ from torchrl_modip.training import checkpoint as checkpoint_mod
 from torchrl_modip.training import config as config_mod
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.collection import OnlineCollector
-from torchrl_modip.training.config import TaskConfig
+from torchrl_modip.training.config import PlannerConfig, TaskConfig
 from torchrl_modip.training.trainer import _make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -515,6 +515,30 @@ def test_auto_precision_follows_the_machine(monkeypatch):
     monkeypatch.setattr("shutil.which", lambda name: None)
     dtype, compiled, note = resolve_precision("auto", "auto", "cpu")
     assert (dtype, compiled) == (None, False) and "compiler" in note
+
+
+def test_every_planner_setting_reaches_the_planner_by_name():
+    """A PlannerConfig field is a DPGuidedMPPIPlanner argument of the same name: changed in the
+    config, it is changed on the built planner, with no other code naming it."""
+    defaults = PlannerConfig()
+    changed = {
+        "horizon": 3,
+        "num_samples": 40,
+        "num_prior_samples": 5,
+        "num_elites": 6,
+        "iterations": 2,
+        "temperature": 0.5,
+        "min_std": 0.1,
+        "max_std": 1.5,
+        "terminal": "q",
+        "policy_only": True,
+        "exploration_std": 0.3,
+    }
+    assert set(changed) == set(defaults.planner_kwargs())
+    assert all(getattr(defaults, key) != value for key, value in changed.items())
+    cfg = TrainConfig().replace(**{f"planner.{k}": v for k, v in changed.items()})
+    planner = MODIPAgent(cfg, obs_dim=11, action_dim=3).planner(cfg.planner)
+    assert {key: getattr(planner, key) for key in changed} == changed
 
 
 def test_async_collector_acts_with_the_learners_new_weights():

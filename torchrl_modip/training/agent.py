@@ -110,30 +110,25 @@ class MODIPAgent(nn.Module):
     def planner(
         self, planner_cfg: PlannerConfig, *, exploration_std: float | None = None
     ) -> DPGuidedMPPIPlanner:
-        """The DP-guided MPPI planner over this agent's networks (a TorchRL policy)."""
-        c = planner_cfg
+        """The DP-guided MPPI planner over this agent's networks (a TorchRL policy), with every
+        ``PlannerConfig`` setting passed by name; ``exploration_std`` replaces the config's."""
         device = next(self.world_model.parameters()).device
-        amp_dtype, compile, _ = resolve_precision(c.precision, c.compile, device)
+        amp_dtype, compile, _ = resolve_precision(
+            planner_cfg.precision, planner_cfg.compile, device
+        )
+        settings = planner_cfg.planner_kwargs()
+        if exploration_std is not None:
+            settings["exploration_std"] = exploration_std
         spec = Bounded(-1.0, 1.0, shape=(self.action_dim,), device=device)
         return DPGuidedMPPIPlanner(
             self.world_model,
             self.critic,
             spec,
             prior=self.actor,
-            horizon=c.horizon,
-            num_samples=c.num_samples,
-            num_prior_samples=c.num_prior_samples,
-            num_elites=c.num_elites,
-            iterations=c.iterations,
-            temperature=c.temperature,
-            min_std=c.min_std,
-            max_std=c.max_std,
-            terminal=c.terminal,
-            policy_only=c.policy_only,
-            exploration_std=c.exploration_std if exploration_std is None else exploration_std,
             gamma=self.gamma,
             amp_dtype=amp_dtype,
             compile=compile,
+            **settings,
         ).to(device)
 
     def agent_state(self) -> dict:
