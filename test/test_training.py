@@ -19,7 +19,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
-from torchrl_modip.data import DatasetError
+from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
 from torchrl_modip.envs import TASKS
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.nn import Mish
@@ -29,6 +29,7 @@ from torchrl_modip.planners.fused import FusedLatentRollout
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training import (
     ConfigError,
+    Factories,
     LinearSchedule,
     MODIPTrainer,
     TrainConfig,
@@ -244,6 +245,28 @@ def _check_run(run_dir: Path, results: dict, total_steps: int) -> None:
     steps = [int(line.split(",")[0]) for line in (scalars / "train/loss_q.csv").open()]
     assert steps == sorted(set(steps)) and steps[-1] == total_steps
     assert (scalars / "eval/planner_metric.csv").is_file()
+
+
+def test_a_factory_swaps_one_part(minari_root, tmp_path):
+    """``Factories(make_optimizers=...)`` replaces the optimizers only: the updates step and
+    clip the swapped ones' parameters, every other part is the default factories' (issue 12.4)."""
+    built = []
+
+    def sgd(cfg, model_loss, actor):
+        model_params = [p for p in model_loss.parameters() if p.requires_grad]
+        built.append((torch.optim.SGD(model_params, lr=0.1), torch.optim.SGD(actor.parameters())))
+        return built[-1]
+
+    trainer = MODIPTrainer(
+        hopper_cfg(minari_root, tmp_path), factories=Factories(make_optimizers=sgd)
+    )
+    assert (trainer.model_optim, trainer.policy_optim) == built[0]
+    assert trainer.model_params == built[0][0].param_groups[0]["params"]
+    assert isinstance(trainer.buffer, OfflineOnlineBuffer) and trainer.eval_env.batch_size == ()
+    before = [p.detach().clone() for p in trainer.model_params]
+    trainer._model_update(trainer.buffer.sample(0))
+    moved = [not torch.equal(a, p) for a, p in zip(before, trainer.model_params, strict=True)]
+    assert any(moved)
 
 
 def test_smoke_end_to_end_hopper(minari_root, tmp_path):

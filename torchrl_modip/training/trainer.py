@@ -55,13 +55,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torch.nn.utils import clip_grad_norm_
 from torchrl.envs import EnvBase, RewardSum, Transform
-from torchrl.objectives import SoftUpdate
 from tqdm import tqdm
 
-from torchrl_modip.data import OfflineOnlineBuffer, check_dataset_matches_env
-from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss
+from torchrl_modip.data import check_dataset_matches_env
+from torchrl_modip.objectives import DiffusionBCLoss
 from torchrl_modip.runtime import resolve_precision
-from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.checkpoint import (
     CHECKPOINT_VERSION,
     load_checkpoint_or_previous,
@@ -73,6 +71,8 @@ from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import TaskConfig, TrainConfig
 from torchrl_modip.training.datasets import load_task_dataset, make_task_env
 from torchrl_modip.training.evaluation import EvalResult, evaluate
+from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
+from torchrl_modip.training.factories import Factories
 from torchrl_modip.training.outputs import (
     CHECKPOINT,
     PREVIOUS_CHECKPOINT,
@@ -87,7 +87,6 @@ from torchrl_modip.training.schedules import LinearSchedule
 from torchrl_modip.training.timing import Timer, due
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
-_EVAL_SEED_OFFSET = 10_000  # eval envs never share seeds with the collection envs
 
 
 @dataclass
@@ -104,6 +103,12 @@ class TrainState:
     bc_eval: dict | None = None
     history: list = field(default_factory=list)  # one dict per evaluation
     timings: dict = field(default_factory=dict)  # wall seconds per stage
+
+
+def _optimized_params(optim: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
+    """The parameters ``optim`` steps: those whose gradients an update clips (also for an
+    optimizer swapped in through :class:`Factories`)."""
+    return [p for group in optim.param_groups for p in group["params"]]
 
 
 def _make_collect_env(task: TaskConfig, seed: int, primer: Transform) -> EnvBase:
@@ -167,6 +172,8 @@ class MODIPTrainer:
         cfg: the typed configuration.
         dataset: the offline TED dataset; default: loaded from ``cfg.task``.
         run_dir: where outputs go; default: :func:`~torchrl_modip.training.outputs.resolve_run_dir`.
+        factories: the ``make_*`` functions the parts are built with; default: those of
+            :mod:`~torchrl_modip.training.factories`; replace one to swap that part.
 
     ``cfg.resume=True`` continues the run directory's last checkpoint with ``cfg`` as given:
     pass the checkpoint's saved config (``load_checkpoint(path)["config"]``) with only the
@@ -181,6 +188,7 @@ class MODIPTrainer:
         *,
         dataset: TensorDictBase | None = None,
         run_dir: str | Path | None = None,
+        factories: Factories | None = None,
     ):
         self.run_dir = Path(run_dir) if run_dir is not None else resolve_run_dir(cfg)
         check_writable(self.run_dir)  # before any work, not at the first checkpoint
@@ -197,48 +205,21 @@ class MODIPTrainer:
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
 
-        self.eval_env = make_task_env(
-            cfg.task, seed=cfg.seed + _EVAL_SEED_OFFSET, device=cfg.device
-        )
+        factories = factories or Factories()
+        self.eval_env = factories.make_eval_env(cfg)
         offline = load_task_dataset(cfg.task) if dataset is None else dataset
         check_dataset_matches_env(offline, self.eval_env, name=cfg.task.dataset)
         obs_dim = self.eval_env.observation_spec["observation"].shape[-1]
         action_dim = self.eval_env.action_spec.shape[-1]
 
-        self.agent = MODIPAgent(cfg, obs_dim, action_dim).to(self.device)
-        self.buffer = OfflineOnlineBuffer(
-            offline,
-            online_capacity=cfg.online.online_capacity,
-            slice_len=cfg.planner.horizon,
-            batch_size=cfg.optim.batch_size,
-            beta0=cfg.schedule.beta0,
-            beta_final=cfg.schedule.beta_final,
-            beta_steps=cfg.schedule.beta_steps,
-            chunk_len=cfg.policy.chunk,
-            sampler=cfg.optim.sampler,
+        self.agent = factories.make_agent(cfg, obs_dim, action_dim)
+        self.buffer = factories.make_offline_buffer(cfg, offline)
+        self.model_loss, self.target_updater = factories.make_model_loss(cfg, self.agent)
+        self.model_optim, self.policy_optim = factories.make_optimizers(
+            cfg, self.model_loss, self.agent.actor
         )
-        loss = cfg.loss
-        self.model_loss = MODIPLoss(
-            self.agent.world_model,
-            self.agent.critic,
-            gamma=loss.gamma,
-            rollout_coef=loss.rollout_coef,
-            consistency_coef=loss.consistency_coef,
-            reward_coef=loss.reward_coef,
-            value_coef=loss.value_coef,
-            rho=loss.rho,
-            rho_means=loss.rho_means,
-            indicator_vs=loss.indicator_vs,
-            policy_coupled=loss.policy_coupled_targets,
-            actor=self.agent.actor if loss.policy_coupled_targets else None,
-        )
-        self.target_updater = SoftUpdate(self.model_loss, tau=loss.tau)
-        self.model_params = [p for p in self.model_loss.parameters() if p.requires_grad]
-        self.policy_params = list(self.agent.actor.parameters())
-        # foreach: multi-tensor Adam. Not fused=True: the fused kernel does not bump the
-        # parameters' version counters, by which the planner's fused evaluator sees new weights.
-        self.model_optim = torch.optim.Adam(self.model_params, lr=cfg.optim.lr, foreach=True)
-        self.policy_optim = torch.optim.Adam(self.policy_params, lr=cfg.optim.lr, foreach=True)
+        self.model_params = _optimized_params(self.model_optim)  # what the updates clip
+        self.policy_params = _optimized_params(self.policy_optim)
         self.amp_dtype, _, update_note = resolve_precision(cfg.optim.precision, False, self.device)
         _, _, planner_note = resolve_precision(
             cfg.planner.precision, cfg.planner.compile, self.device
