@@ -147,7 +147,7 @@ def test_config_replace():
     [
         ("policy_only", lambda c: c.planner.policy_only),
         ("terminal_q", lambda c: c.planner.terminal == "q"),
-        ("prior_mlp", lambda c: c.policy.prior == "mlp"),
+        ("prior_mlp", lambda c: c.policy.kind == "gaussian"),
         ("no_offline_pretrain", lambda c: not c.offline.pretrain),
         ("policy_coupled_targets", lambda c: c.loss.policy_coupled_targets),
     ],
@@ -172,7 +172,13 @@ def test_every_task_config_is_valid(task):
 
 def test_config_of_an_earlier_version_still_loads():
     """Checkpoints keep ``cfg.to_dict()``: a config saved with ``task.sparse`` (now a fact of the
-    task) loads when it agrees with the task and is refused by name when it does not."""
+    task) loads when it agrees with the task and is refused by name when it does not; the old
+    ``policy.prior: diffusion|mlp`` is read as ``policy.kind: diffusion|gaussian``."""
+    old = TrainConfig().to_dict()
+    old["policy"]["prior"] = old["policy"].pop("kind")
+    assert TrainConfig.from_dict(old) == TrainConfig()
+    old["policy"]["prior"] = "mlp"
+    assert TrainConfig.from_dict(old).policy.kind == "gaussian"
     old = TrainConfig().to_dict()
     old["task"]["sparse"] = False
     assert TrainConfig.from_dict(old) == TrainConfig()
@@ -236,7 +242,7 @@ def test_checkpoint_roundtrip_and_crash_mid_write(tmp_path, monkeypatch):
 def _check_run(run_dir: Path, results: dict, total_steps: int) -> None:
     assert results["env_steps"] == total_steps
     saved = json.loads((run_dir / "results.json").read_text())
-    assert saved["bc"] is not None and saved["modip"] is not None and saved["policy_only"]
+    assert saved["bc"] is not None and saved["modip"] is not None and saved["policy"]
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     assert (run_dir / "config.yaml").is_file()
     for stage in ("model_pretrain_s", "bc_pretrain_s", "collection_s", "finetune_s", "eval_s"):
@@ -344,7 +350,7 @@ def test_same_seed_same_run(minari_root, tmp_path):
         MODIPTrainer(hopper_cfg(minari_root, tmp_path / str(i), f"seed={seed}")).train()
         for i, seed in enumerate((3, 3, 4))
     ]
-    for key in ("bc", "modip", "policy_only", "history"):
+    for key in ("bc", "modip", "policy", "history"):
         assert runs[0][key] == runs[1][key], key
     assert runs[0]["history"] != runs[2]["history"]  # and the seed matters
 

@@ -205,7 +205,7 @@ def run(cfg: TrainConfig, overrides: Sequence[str]) -> int:
 
     print(
         f"{results['task']} ({results['metric']}): BC {fmt(results['bc'])} | MODIP planner "
-        f"{fmt(results['modip'])} | policy only {fmt(results['policy_only'])} | "
+        f"{fmt(results['modip'])} | policy alone {fmt(results['policy'])} | "
         f"{results['env_steps']} env steps, {results['wall_time_s']:.0f} s"
     )
     print(f"results: {trainer.run_dir / 'results.json'}")

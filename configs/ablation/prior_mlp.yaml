@@ -1,5 +1,5 @@
 # @package _global_
-# Table 2: Gaussian MLP policy prior instead of the diffusion policy.
+# Table 2: the planner's prior is a Gaussian MLP actor instead of the diffusion policy.
 ablation: prior_mlp
 policy:
-  prior: mlp
+  kind: gaussian

@@ -89,9 +89,9 @@ from torchrl_modip.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_modip.training.config import TaskConfig
-from torchrl_modip.training.datasets import load_task_dataset, make_task_env
 from torchrl_modip.training.evaluation import evaluate
 from torchrl_modip.training.outputs import write_results
+from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 
 USAGE = (
     "usage: python -m torchrl_modip.baselines.rlpd task=<task> run_dir=<dir> [dataset=...] "

@@ -1,4 +1,4 @@
-"""Tanh-Gaussian MLP chunk policy: the unimodal prior of the paper's "MLP policy" ablation."""
+"""Tanh-Gaussian MLP chunk policy: the unimodal actor of the paper's "MLP policy" ablation."""
 
 from __future__ import annotations
 

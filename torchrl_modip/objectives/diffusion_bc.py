@@ -2,7 +2,7 @@
 
 The policy is trained with its own supervised objective on action chunks from the replay
 (offline demonstrations, then planner-generated online steps): the DP denoising loss, Eq. (4)
-(Eq. (2) with the latent as condition), or the Gaussian prior's negative log-likelihood. During
+(Eq. (2) with the latent as condition), or the Gaussian actor's negative log-likelihood. During
 fine-tuning a frozen copy of the pretrained BC policy regularises it, Eq. (5).
 """
 
@@ -26,7 +26,7 @@ class DiffusionBCLoss(LossModule):
     Args:
         actor: the trained chunk policy, or the ProbabilisticActor holding one (any object
             :func:`~torchrl_modip.modules.get_chunk_policy` accepts). Its ``bc_loss(cond, chunk)``
-            gives the per-batch loss: denoising MSE for the DP, NLL for the Gaussian prior.
+            gives the per-batch loss: denoising MSE for the DP, NLL for the Gaussian actor.
 
     Keyword Args:
         reg_actor: the frozen pretrained BC policy of Eq. (5) (e.g. a ``copy.deepcopy`` of

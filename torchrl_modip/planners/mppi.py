@@ -119,8 +119,10 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             dims of a batched env are dropped). Bounded specs give the clamping bounds.
 
     Keyword Args:
-        prior: chunk policy with ``sample_chunks(cond, n) -> [B, n, H_pi, A]`` conditioned on the
-            latent (diffusion or Gaussian prior), or an actor wrapping one; ``None``: pure MPPI.
+        prior: the planner's proposal distribution (the paper's DP prior; "prior" names this
+            role only): an actor (``modules.make_diffusion_actor``/``make_gaussian_actor``) or
+            the chunk policy inside one, with ``sample_chunks(cond, n) -> [B, n, H_pi, A]``
+            conditioned on the latent; ``None``: pure MPPI.
             When ``horizon > H_pi`` a chunk is continued by sampling again at the latent the world
             model predicts after ``H_pi`` steps.
         horizon, num_samples, num_prior_samples, num_elites, iterations: H, N, N_pi, K, I.

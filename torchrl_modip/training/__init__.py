@@ -10,13 +10,6 @@ back into an acting TorchRL policy), :func:`evaluate`, :func:`save_checkpoint` /
 from torchrl_modip.training.agent import MODIPAgent, load_agent, load_policy
 from torchrl_modip.training.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_modip.training.config import ConfigError, TrainConfig
-from torchrl_modip.training.datasets import (
-    dataset_is_absent,
-    ensure_task_dataset,
-    load_task_dataset,
-    local_dataset_id,
-    make_task_env,
-)
 from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.factories import (
     Factories,
@@ -27,6 +20,13 @@ from torchrl_modip.training.factories import (
     make_optimizers,
 )
 from torchrl_modip.training.schedules import LinearSchedule
+from torchrl_modip.training.tasks import (
+    dataset_is_absent,
+    ensure_task_dataset,
+    load_task_dataset,
+    local_dataset_id,
+    make_task_env,
+)
 from torchrl_modip.training.trainer import MODIPTrainer, TrainState, train
 
 __all__ = [

@@ -29,7 +29,7 @@ from torchrl_modip.training.config import PlannerConfig, TrainConfig
 
 
 class MODIPAgent(nn.Module):
-    """World model, critic, chunk-policy actor and (after pretraining) the frozen BC policy.
+    """World model, critic, actor and (after pretraining) the frozen BC policy.
 
     The actor reads ``"latent"``: in MODIP the policy is conditioned on ``z = h(s)`` (Eq. (4)),
     so an acting policy is always ``encoder -> actor`` (:meth:`policy`).
@@ -56,7 +56,7 @@ class MODIPAgent(nn.Module):
             simnorm_dim=m.simnorm_dim,
         )
         self.critic = Critic(m.latent_dim, action_dim, mlp_dim=m.mlp_dim)
-        if p.prior == "diffusion":
+        if p.kind == "diffusion":
             self.actor = make_diffusion_actor(
                 m.latent_dim,
                 action_dim,
@@ -86,8 +86,8 @@ class MODIPAgent(nn.Module):
         return TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["bc_latent"])
 
     def policy(self, bc: bool = False) -> TensorDictModuleBase:
-        """``observation -> latent -> action``: the chunk policy alone (policy-only), or with
-        ``bc=True`` the frozen BC policy through its own frozen encoder."""
+        """``observation -> latent -> action``: the actor alone (evaluation mode ``policy``),
+        or with ``bc=True`` the frozen BC actor through its own frozen encoder."""
         if bc:
             encoder = TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["latent"])
             return TensorDictSequential(encoder, self._frozen("bc_actor"))
@@ -177,7 +177,7 @@ def load_policy(
     """A TorchRL policy (reads ``"observation"``, writes ``"action"``) from a checkpoint.
 
     ``mode="planner"`` (default) is MODIP's acting policy, the DP-guided planner, without
-    exploration noise; ``"policy"`` the fine-tuned chunk policy alone; ``"bc"`` the frozen BC one.
+    exploration noise; ``"policy"`` the fine-tuned actor alone; ``"bc"`` the frozen BC one.
     """
     agent, cfg = load_agent(path, device)
     if mode == "planner":

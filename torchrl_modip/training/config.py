@@ -111,9 +111,10 @@ class ModelConfig:
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    """The actor: the diffusion policy, or the Gaussian MLP prior (Table 2 ablation)."""
+    """The actor (``MODIPAgent.actor``): ``kind`` says which chunk policy it holds, the
+    diffusion policy or a tanh-Gaussian MLP (the Table 2 ``prior_mlp`` ablation)."""
 
-    prior: Literal["diffusion", "mlp"] = "diffusion"
+    kind: Literal["diffusion", "gaussian"] = "diffusion"
     chunk: int = _default(DiffusionChunkPolicy, "chunk")  # [D] action chunk size
     denoising_steps: int = _default(DiffusionChunkPolicy, "denoising_steps")  # [IDQL] K
     hidden: int = _default(DiffusionChunkPolicy, "hidden")  # [IDQL] LN-ResNet width
@@ -276,8 +277,9 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Build and validate; raises :class:`ConfigError` with one line on any bad value.
 
-        ``data`` may be a config saved by an earlier version (a checkpoint's): keys that have
-        since become facts of the task are checked against them and dropped.
+        ``data`` may be a config saved by an earlier version (a checkpoint's): renamed keys
+        are read under their new names, keys that have since become facts of the task are
+        checked against them and dropped (:func:`_upgrade`).
         """
         cfg = _build(cls, _upgrade(data), "")
         _check_ranges(cfg)
@@ -302,12 +304,21 @@ class TrainConfig:
 
 
 def _upgrade(data: Any) -> Any:
-    """``data`` without the keys earlier versions wrote that are no longer settings.
+    """``data`` in the current keys, from a config an earlier version wrote.
 
-    ``task.sparse`` (before it was read from ``envs.TASKS``): accepted when it agrees with the
-    task, so old checkpoints resume; otherwise it is a contradiction, reported as one line.
+    ``policy.prior: diffusion|mlp`` is ``policy.kind: diffusion|gaussian`` (it names the
+    actor, not the planner's prior). ``task.sparse`` (before it was read from ``envs.TASKS``)
+    is accepted when it agrees with the task, so old checkpoints resume; otherwise it is a
+    contradiction, reported as one line.
     """
-    task = data.get("task") if isinstance(data, dict) else None
+    if not isinstance(data, dict):
+        return data
+    policy = data.get("policy")
+    if isinstance(policy, dict) and "prior" in policy and "kind" not in policy:
+        policy = dict(policy)
+        prior = policy.pop("prior")
+        data = {**data, "policy": {**policy, "kind": {"mlp": "gaussian"}.get(prior, prior)}}
+    task = data.get("task")
     if not isinstance(task, dict) or "sparse" not in task:
         return data
     task = dict(task)

@@ -23,7 +23,7 @@ from torchrl_modip.data import OfflineOnlineBuffer
 from torchrl_modip.objectives import MODIPLoss
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.config import TrainConfig
-from torchrl_modip.training.datasets import make_task_env
+from torchrl_modip.training.tasks import make_task_env
 
 EVAL_SEED_OFFSET = 10_000  # eval envs never share seeds with the collection envs
 

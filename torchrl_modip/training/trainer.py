@@ -69,7 +69,6 @@ from torchrl_modip.training.checkpoint import (
 )
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import TaskConfig, TrainConfig
-from torchrl_modip.training.datasets import load_task_dataset, make_task_env
 from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
 from torchrl_modip.training.factories import Factories
@@ -84,6 +83,7 @@ from torchrl_modip.training.outputs import (
     write_results,
 )
 from torchrl_modip.training.schedules import LinearSchedule
+from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 from torchrl_modip.training.timing import Timer, due
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
@@ -625,7 +625,7 @@ class MODIPTrainer:
             "metric": "success_rate" if cfg.task.sparse else "return",
             "bc": state.bc_eval,
             "modip": last.get("planner"),
-            "policy_only": last.get("policy"),
+            "policy": last.get("policy"),
             "env_steps": state.env_steps,
             "updates": state.updates,
             "wall_time_s": state.timings.get("total_s", 0.0),
