@@ -8,9 +8,11 @@
 
 (``torchrl-modip-train`` is the same command; ``examples/modip_d4rl.py`` wraps it.)
 
-Configuration: Hydra, the package ``torchrl_modip.configs`` (the repository's ``configs/``,
-shipped in the wheel): ``config.yaml`` with the groups ``task/``, ``preset/`` and ``ablation/``;
-any key can be overridden as ``key=value``. The composed config becomes one typed
+Configuration: Hydra. The defaults and the group ``task/`` are the structured config of
+:mod:`torchrl_modip.training.config` (registered with Hydra's ConfigStore on import); the package
+``torchrl_modip.configs`` (the repository's ``configs/``, shipped in the wheel) composes them in
+``config.yaml`` with the override groups ``preset/`` and ``ablation/``; any key can be
+overridden as ``key=value``. The composed config becomes one typed
 :class:`~torchrl_modip.training.TrainConfig`. Every job of a sweep is composed and checked before
 the first one trains, so a bad override, an unknown task, an unavailable device or a forbidden
 change on resume ends with one ``error:`` line and exit status 2, before any work.

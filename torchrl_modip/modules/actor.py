@@ -150,17 +150,14 @@ def make_diffusion_actor(
     cond_dim: int,
     action_dim: int,
     *,
-    chunk: int = 4,
-    denoising_steps: int = 5,
     in_key: str = "observation",
     spec: Composite | None = None,
     **policy_kwargs,
 ) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` over a new :class:`DiffusionChunkPolicy` (``policy_kwargs``:
-    ``hidden``, ``blocks``, ``dropout``, ``emb_dim``, ``deterministic_seed``)."""
-    policy = DiffusionChunkPolicy(
-        cond_dim, action_dim, chunk=chunk, denoising_steps=denoising_steps, **policy_kwargs
-    )
+    its ``chunk``, ``denoising_steps``, ``hidden``, ``blocks``, ``dropout``, ``emb_dim``,
+    ``deterministic_seed``, with its defaults)."""
+    policy = DiffusionChunkPolicy(cond_dim, action_dim, **policy_kwargs)
     return make_chunk_actor(policy, in_key=in_key, spec=spec)
 
 
@@ -168,14 +165,13 @@ def make_gaussian_actor(
     cond_dim: int,
     action_dim: int,
     *,
-    chunk: int = 4,
     in_key: str = "observation",
     spec: Composite | None = None,
     **policy_kwargs,
 ) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` over a new :class:`GaussianChunkPolicy` (``policy_kwargs``:
-    ``mlp_dim``, ``log_std_min``, ``log_std_max``)."""
-    policy = GaussianChunkPolicy(cond_dim, action_dim, chunk=chunk, **policy_kwargs)
+    its ``chunk``, ``mlp_dim``, ``log_std_min``, ``log_std_max``, with its defaults)."""
+    policy = GaussianChunkPolicy(cond_dim, action_dim, **policy_kwargs)
     return make_chunk_actor(policy, in_key=in_key, spec=spec)
 
 
