@@ -185,6 +185,7 @@ def test_config_of_an_earlier_version_still_loads():
     old["task"]["sparse"] = True
     with pytest.raises(ConfigError, match=r"^task.sparse: task hopper has dense rewards"):
         TrainConfig.from_dict(old)
+    assert TaskConfig.from_dict({"name": "lift", "sparse": True}) == TaskConfig(name="lift")
 
 
 # ---------------------------------------------------------------------------- schedules

@@ -378,7 +378,7 @@ def train_rlpd(
         state = load_checkpoint(last)
         if state["task"]["name"] != task.name:
             raise ValueError(f"{last} is a run of task {state['task']['name']}, not {task.name}")
-        task, seed = TaskConfig(**state["task"]), state["seed"]
+        task, seed = TaskConfig.from_dict(state["task"]), state["seed"]
     eval_env = make_task_env(task, seed=seed + EVAL_SEED_OFFSET)
     offline_data = load_task_dataset(task)
     check_dataset_matches_env(offline_data, eval_env, name=task.dataset)

@@ -86,6 +86,12 @@ class TaskConfig:
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TaskConfig:
+        """Typed, from a dict that an earlier version may have written (``task.sparse``, see
+        :func:`_upgrade`); raises :class:`ConfigError` with one line on a bad value."""
+        return _build(cls, _upgrade({"task": data})["task"], "task.")
+
     @property
     def info(self) -> TaskInfo:
         """The task's facts (``envs.TASKS``)."""
