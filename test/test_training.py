@@ -3,37 +3,47 @@ kitchen envs, datasets recorded in the test), every ablation switch, and load_po
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import inspect
 import json
 import os
 from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
+from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
+from torchrl_modip.envs import TASKS
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.nn import Mish
+from torchrl_modip.objectives import MODIPLoss
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 from torchrl_modip.planners.fused import FusedLatentRollout
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training import (
     ConfigError,
+    Factories,
     LinearSchedule,
     MODIPTrainer,
     TrainConfig,
+    ensure_task_dataset,
     load_checkpoint,
     load_policy,
     make_task_env,
     save_checkpoint,
 )
 from torchrl_modip.training import checkpoint as checkpoint_mod
+from torchrl_modip.training import config as config_mod
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.collection import OnlineCollector
+from torchrl_modip.training.config import PlannerConfig, TaskConfig
 from torchrl_modip.training.trainer import _make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
@@ -137,7 +147,7 @@ def test_config_replace():
     [
         ("policy_only", lambda c: c.planner.policy_only),
         ("terminal_q", lambda c: c.planner.terminal == "q"),
-        ("prior_mlp", lambda c: c.policy.prior == "mlp"),
+        ("prior_mlp", lambda c: c.policy.kind == "gaussian"),
         ("no_offline_pretrain", lambda c: not c.offline.pretrain),
         ("policy_coupled_targets", lambda c: c.loss.policy_coupled_targets),
     ],
@@ -147,16 +157,63 @@ def test_ablation_groups(ablation, check):
     assert check(cfg) and cfg.ablation == ablation
 
 
-@pytest.mark.parametrize("task", sorted(p.stem for p in (CONFIG_DIR / "task").glob("*.yaml")))
+@pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_task_config_is_valid(task):
+    """``task=<name>`` is the task's TaskConfig, its facts read from envs.TASKS."""
     cfg = compose_cfg(f"task={task}")
-    assert cfg.task.name == task
+    info = TASKS[task]
+    assert cfg.task == TaskConfig(name=task) and cfg.task.sparse == info.sparse
+    assert (cfg.task.dataset, cfg.task.dataset_kind, cfg.task.max_episode_steps) == (
+        info.default_dataset,
+        info.dataset_kind,
+        info.max_episode_steps,
+    )
+
+
+def test_config_of_an_earlier_version_still_loads():
+    """Checkpoints keep ``cfg.to_dict()``: a config saved with ``task.sparse`` (now a fact of the
+    task) loads when it agrees with the task and is refused by name when it does not; the old
+    ``policy.prior: diffusion|mlp`` is read as ``policy.kind: diffusion|gaussian``."""
+    old = TrainConfig().to_dict()
+    old["policy"]["prior"] = old["policy"].pop("kind")
+    assert TrainConfig.from_dict(old) == TrainConfig()
+    old["policy"]["prior"] = "mlp"
+    assert TrainConfig.from_dict(old).policy.kind == "gaussian"
+    old = TrainConfig().to_dict()
+    old["task"]["sparse"] = False
+    assert TrainConfig.from_dict(old) == TrainConfig()
+    old["task"]["sparse"] = True
+    with pytest.raises(ConfigError, match=r"^task.sparse: task hopper has dense rewards"):
+        TrainConfig.from_dict(old)
+    assert TaskConfig.from_dict({"name": "lift", "sparse": True}) == TaskConfig(name="lift")
 
 
 # ---------------------------------------------------------------------------- schedules
 def test_lambda_schedule_app_c():
     lam = LinearSchedule(1.0, 0.0, 200_000)
     assert lam(0) == 1.0 and lam(100_000) == pytest.approx(0.5) and lam(10**7) == 0.0
+
+
+# ---------------------------------------------------------------------------- datasets
+def test_missing_default_dataset_is_recorded_once(tmp_path, capsys):
+    """The task's absent default dataset is recorded locally (collect_policy, collect_episodes)
+    and reused by the next call; a dataset the user named is never replaced."""
+    task = dataclasses.replace(
+        TrainConfig().task,
+        dataset_root=str(tmp_path),
+        download=False,
+        collect_episodes=2,
+        max_episode_steps=20,
+    )
+    local, data = ensure_task_dataset(task, seed=0)
+    assert local.dataset == "local/hopper/random2-v0" and local.dataset_kind == "minari"
+    assert int(data.get("episode").unique().numel()) == 2
+    assert "recording 2 episodes" in capsys.readouterr().out
+    again, same = ensure_task_dataset(task, seed=0)
+    assert again == local and torch.equal(same.get("action"), data.get("action"))
+    assert "using local dataset local/hopper/random2-v0" in capsys.readouterr().out
+    with pytest.raises(DatasetError, match="not found"):
+        ensure_task_dataset(task, explicit=True)
 
 
 # ---------------------------------------------------------------------------- checkpoints
@@ -186,7 +243,7 @@ def test_checkpoint_roundtrip_and_crash_mid_write(tmp_path, monkeypatch):
 def _check_run(run_dir: Path, results: dict, total_steps: int) -> None:
     assert results["env_steps"] == total_steps
     saved = json.loads((run_dir / "results.json").read_text())
-    assert saved["bc"] is not None and saved["modip"] is not None and saved["policy_only"]
+    assert saved["bc"] is not None and saved["modip"] is not None and saved["policy"]
     assert (run_dir / "learning_curve.png").stat().st_size > 0
     assert (run_dir / "config.yaml").is_file()
     for stage in ("model_pretrain_s", "bc_pretrain_s", "collection_s", "finetune_s", "eval_s"):
@@ -195,6 +252,28 @@ def _check_run(run_dir: Path, results: dict, total_steps: int) -> None:
     steps = [int(line.split(",")[0]) for line in (scalars / "train/loss_q.csv").open()]
     assert steps == sorted(set(steps)) and steps[-1] == total_steps
     assert (scalars / "eval/planner_metric.csv").is_file()
+
+
+def test_a_factory_swaps_one_part(minari_root, tmp_path):
+    """``Factories(make_optimizers=...)`` replaces the optimizers only: the updates step and
+    clip the swapped ones' parameters, every other part is the default factories' (issue 12.4)."""
+    built = []
+
+    def sgd(cfg, model_loss, actor):
+        model_params = [p for p in model_loss.parameters() if p.requires_grad]
+        built.append((torch.optim.SGD(model_params, lr=0.1), torch.optim.SGD(actor.parameters())))
+        return built[-1]
+
+    trainer = MODIPTrainer(
+        hopper_cfg(minari_root, tmp_path), factories=Factories(make_optimizers=sgd)
+    )
+    assert (trainer.model_optim, trainer.policy_optim) == built[0]
+    assert trainer.model_params == built[0][0].param_groups[0]["params"]
+    assert isinstance(trainer.buffer, OfflineOnlineBuffer) and trainer.eval_env.batch_size == ()
+    before = [p.detach().clone() for p in trainer.model_params]
+    trainer._model_update(trainer.buffer.sample(0))
+    moved = [not torch.equal(a, p) for a, p in zip(before, trainer.model_params, strict=True)]
+    assert any(moved)
 
 
 def test_smoke_end_to_end_hopper(minari_root, tmp_path):
@@ -272,7 +351,7 @@ def test_same_seed_same_run(minari_root, tmp_path):
         MODIPTrainer(hopper_cfg(minari_root, tmp_path / str(i), f"seed={seed}")).train()
         for i, seed in enumerate((3, 3, 4))
     ]
-    for key in ("bc", "modip", "policy_only", "history"):
+    for key in ("bc", "modip", "policy", "history"):
         assert runs[0][key] == runs[1][key], key
     assert runs[0]["history"] != runs[2]["history"]  # and the seed matters
 
@@ -370,29 +449,53 @@ def test_multi_env_collection(minari_root, tmp_path):
     assert trainer.buffer.online_buffer is not None
 
 
-def _untagged_values(text: str) -> list[str]:
-    """Numeric entries of config.yaml's sections with no source tag on their line or section."""
-    tags = ("[D]", "[C]", "[TD-MPC2]", "[IDQL]", "[AFU]", "[ours]")
-    section_tagged, untagged = False, []
-    for line in text.splitlines():
-        if not line.startswith(" "):  # a section (or a top-level run setting)
-            section_tagged = any(tag in line for tag in tags)
-            continue
-        key, _, rest = line.strip().partition(":")
-        try:
-            float(rest.split("#")[0])
-        except ValueError:
-            continue
-        if not section_tagged and not any(tag in line for tag in tags):
-            untagged.append(key)
+SOURCE_TAGS = ("[D]", "[C]", "[TD-MPC2]", "[IDQL]", "[AFU]", "[ours]")
+
+
+def _untagged_defaults(*classes) -> list[str]:
+    """Numeric fields of config dataclasses whose definition line names no source."""
+    untagged = []
+    for cls in classes:
+        lines = inspect.getsource(cls).splitlines()
+        for f in dataclasses.fields(cls):
+            if isinstance(f.default, bool) or not isinstance(f.default, int | float):
+                continue
+            (line,) = [line for line in lines if line.strip().startswith(f"{f.name}:")]
+            if not any(tag in line for tag in SOURCE_TAGS):
+                untagged.append(f"{cls.__name__}.{f.name}")
     return untagged
 
 
+@dataclasses.dataclass
+class _Untagged:
+    steps: int = 5
+    rate: float = 0.5  # [ours]
+
+
 def test_every_numeric_default_names_its_source():
-    """config.yaml marks where each numeric value comes from (App. D, the paper's text, TD-MPC2,
-    IDQL, AFU or our choice), once, on its line or on its section's line."""
-    assert _untagged_values((CONFIG_DIR / "config.yaml").read_text()) == []
-    assert "denoising_steps" in _untagged_values("policy:\n  denoising_steps: 5\n")
+    """Each numeric default of the config sections says where it comes from (App. D, the
+    paper's text, TD-MPC2, IDQL, AFU or our choice) on its line in training/config.py, the one
+    place defaults are written (config.yaml only composes)."""
+    sections = [type(getattr(TrainConfig(), f.name)) for f in dataclasses.fields(TrainConfig)]
+    sections = [cls for cls in sections if dataclasses.is_dataclass(cls)]
+    assert len(sections) == 10 and _untagged_defaults(*sections) == []
+    assert _untagged_defaults(_Untagged) == ["_Untagged.steps"]
+    assert (
+        "[ours]" in inspect.getsource(config_mod).split("_COLLECT_EPISODES = ")[1].splitlines()[0]
+    )
+
+
+def test_config_yaml_only_composes():
+    """configs/ writes no default of its own: config.yaml is a defaults list, and the composed
+    config with the sizes presets left out is exactly TrainConfig()'s defaults."""
+    assert set(yaml.safe_load((CONFIG_DIR / "config.yaml").read_text())) == {"defaults"}
+    composed = compose_cfg("preset=paper").to_dict()
+    defaults = TrainConfig(preset="paper").to_dict()
+    paper = yaml.safe_load((CONFIG_DIR / "preset" / "paper.yaml").read_text())
+    assert {k: v for k, v in composed.items() if k not in paper} == {
+        k: v for k, v in defaults.items() if k not in paper
+    }
+    assert composed["loss"]["rho"] == 0.8 == inspect.signature(MODIPLoss).parameters["rho"].default
 
 
 def test_fast_update_path_learns_the_same(minari_root, tmp_path):
@@ -442,6 +545,30 @@ def test_auto_precision_follows_the_machine(monkeypatch):
     monkeypatch.setattr("shutil.which", lambda name: None)
     dtype, compiled, note = resolve_precision("auto", "auto", "cpu")
     assert (dtype, compiled) == (None, False) and "compiler" in note
+
+
+def test_every_planner_setting_reaches_the_planner_by_name():
+    """A PlannerConfig field is a DPGuidedMPPIPlanner argument of the same name: changed in the
+    config, it is changed on the built planner, with no other code naming it."""
+    defaults = PlannerConfig()
+    changed = {
+        "horizon": 3,
+        "num_samples": 40,
+        "num_prior_samples": 5,
+        "num_elites": 6,
+        "iterations": 2,
+        "temperature": 0.5,
+        "min_std": 0.1,
+        "max_std": 1.5,
+        "terminal": "q",
+        "policy_only": True,
+        "exploration_std": 0.3,
+    }
+    assert set(changed) == set(defaults.planner_kwargs())
+    assert all(getattr(defaults, key) != value for key, value in changed.items())
+    cfg = TrainConfig().replace(**{f"planner.{k}": v for k, v in changed.items()})
+    planner = MODIPAgent(cfg, obs_dim=11, action_dim=3).planner(cfg.planner)
+    assert {key: getattr(planner, key) for key in changed} == changed
 
 
 def test_async_collector_acts_with_the_learners_new_weights():

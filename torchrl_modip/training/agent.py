@@ -29,7 +29,7 @@ from torchrl_modip.training.config import PlannerConfig, TrainConfig
 
 
 class MODIPAgent(nn.Module):
-    """World model, critic, chunk-policy actor and (after pretraining) the frozen BC policy.
+    """World model, critic, actor and (after pretraining) the frozen BC policy.
 
     The actor reads ``"latent"``: in MODIP the policy is conditioned on ``z = h(s)`` (Eq. (4)),
     so an acting policy is always ``encoder -> actor`` (:meth:`policy`).
@@ -56,7 +56,7 @@ class MODIPAgent(nn.Module):
             simnorm_dim=m.simnorm_dim,
         )
         self.critic = Critic(m.latent_dim, action_dim, mlp_dim=m.mlp_dim)
-        if p.prior == "diffusion":
+        if p.kind == "diffusion":
             self.actor = make_diffusion_actor(
                 m.latent_dim,
                 action_dim,
@@ -86,8 +86,8 @@ class MODIPAgent(nn.Module):
         return TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["bc_latent"])
 
     def policy(self, bc: bool = False) -> TensorDictModuleBase:
-        """``observation -> latent -> action``: the chunk policy alone (policy-only), or with
-        ``bc=True`` the frozen BC policy through its own frozen encoder."""
+        """``observation -> latent -> action``: the actor alone (evaluation mode ``policy``),
+        or with ``bc=True`` the frozen BC actor through its own frozen encoder."""
         if bc:
             encoder = TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["latent"])
             return TensorDictSequential(encoder, self._frozen("bc_actor"))
@@ -110,30 +110,25 @@ class MODIPAgent(nn.Module):
     def planner(
         self, planner_cfg: PlannerConfig, *, exploration_std: float | None = None
     ) -> DPGuidedMPPIPlanner:
-        """The DP-guided MPPI planner over this agent's networks (a TorchRL policy)."""
-        c = planner_cfg
+        """The DP-guided MPPI planner over this agent's networks (a TorchRL policy), with every
+        ``PlannerConfig`` setting passed by name; ``exploration_std`` replaces the config's."""
         device = next(self.world_model.parameters()).device
-        amp_dtype, compile, _ = resolve_precision(c.precision, c.compile, device)
+        amp_dtype, compile, _ = resolve_precision(
+            planner_cfg.precision, planner_cfg.compile, device
+        )
+        settings = planner_cfg.planner_kwargs()
+        if exploration_std is not None:
+            settings["exploration_std"] = exploration_std
         spec = Bounded(-1.0, 1.0, shape=(self.action_dim,), device=device)
         return DPGuidedMPPIPlanner(
             self.world_model,
             self.critic,
             spec,
             prior=self.actor,
-            horizon=c.horizon,
-            num_samples=c.num_samples,
-            num_prior_samples=c.num_prior_samples,
-            num_elites=c.num_elites,
-            iterations=c.iterations,
-            temperature=c.temperature,
-            min_std=c.min_std,
-            max_std=c.max_std,
-            terminal=c.terminal,
-            policy_only=c.policy_only,
-            exploration_std=c.exploration_std if exploration_std is None else exploration_std,
             gamma=self.gamma,
             amp_dtype=amp_dtype,
             compile=compile,
+            **settings,
         ).to(device)
 
     def agent_state(self) -> dict:
@@ -182,7 +177,7 @@ def load_policy(
     """A TorchRL policy (reads ``"observation"``, writes ``"action"``) from a checkpoint.
 
     ``mode="planner"`` (default) is MODIP's acting policy, the DP-guided planner, without
-    exploration noise; ``"policy"`` the fine-tuned chunk policy alone; ``"bc"`` the frozen BC one.
+    exploration noise; ``"policy"`` the fine-tuned actor alone; ``"bc"`` the frozen BC one.
     """
     agent, cfg = load_agent(path, device)
     if mode == "planner":
