@@ -122,9 +122,9 @@ def test_resume_after_sigkill(minari_root, tmp_path, collector):
         f"online.collector={collector}",
         "online.total_steps=300",
         "online.frames_per_batch=20",
-        "checkpoint_every=60",
+        "online.checkpoint_every=60",
         "eval.every=100",
-        "log_every=20",
+        "online.log_every=20",
     ]
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ckpt = run_dir / "checkpoints" / "last.pt"

@@ -81,7 +81,7 @@ def test_signal_checkpoints_and_resumes(minari_root, tmp_path, sig):  # noqa: F8
         f"run_dir={run_dir}",
         "online.total_steps=200",
         "eval.every=100",
-        "checkpoint_every=60",
+        "online.checkpoint_every=60",
     ]
     proc = subprocess.Popen(cmd, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     ckpt = run_dir / "checkpoints" / "last.pt"

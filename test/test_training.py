@@ -56,8 +56,10 @@ TINY = [
     "eval.every=40",
     "eval.episodes=1",
     "task.max_episode_steps=20",
-    "checkpoint_every=20",
-    "log_every=20",
+    "offline.checkpoint_every=20",
+    "offline.log_every=20",
+    "online.checkpoint_every=20",
+    "online.log_every=20",
     "optim.batch_size=8",
     "planner.num_samples=16",
     "planner.num_elites=4",
@@ -173,7 +175,8 @@ def test_every_task_config_is_valid(task):
 def test_config_of_an_earlier_version_still_loads():
     """Checkpoints keep ``cfg.to_dict()``: a config saved with ``task.sparse`` (now a fact of the
     task) loads when it agrees with the task and is refused by name when it does not; the old
-    ``policy.prior: diffusion|mlp`` is read as ``policy.kind: diffusion|gaussian``."""
+    ``policy.prior: diffusion|mlp`` is read as ``policy.kind: diffusion|gaussian``; the old
+    top-level ``log_every``/``checkpoint_every`` as both sections' keys."""
     old = TrainConfig().to_dict()
     old["policy"]["prior"] = old["policy"].pop("kind")
     assert TrainConfig.from_dict(old) == TrainConfig()
@@ -186,6 +189,12 @@ def test_config_of_an_earlier_version_still_loads():
     with pytest.raises(ConfigError, match=r"^task.sparse: task hopper has dense rewards"):
         TrainConfig.from_dict(old)
     assert TaskConfig.from_dict({"name": "lift", "sparse": True}) == TaskConfig(name="lift")
+    old = TrainConfig().to_dict()
+    for section in ("offline", "online"):  # top-level cadences counted both units
+        del old[section]["log_every"], old[section]["checkpoint_every"]
+    cfg = TrainConfig.from_dict({**old, "log_every": 7, "checkpoint_every": 70})
+    assert (cfg.offline.log_every, cfg.online.log_every) == (7, 7)
+    assert (cfg.offline.checkpoint_every, cfg.online.checkpoint_every) == (70, 70)
 
 
 # ---------------------------------------------------------------------------- schedules

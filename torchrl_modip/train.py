@@ -63,8 +63,10 @@ CONFIG_MODULE = "torchrl_modip.configs"
 SAFE_ON_RESUME = (
     "online.total_steps",
     "eval",
-    "log_every",
-    "checkpoint_every",
+    "offline.log_every",
+    "offline.checkpoint_every",
+    "online.log_every",
+    "online.checkpoint_every",
     "logger",
     "progress",
     "task.dataset_root",

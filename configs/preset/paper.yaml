@@ -10,5 +10,3 @@ online:
   updates_per_step: 1.0
 eval:
   every: 50000
-checkpoint_every: 50000
-log_every: 1000

@@ -29,13 +29,15 @@ schedule:
 offline:
   model_steps: 3000
   bc_steps: 3000
+  log_every: 500
+  checkpoint_every: 2500
 online:
   total_steps: 10000
   frames_per_batch: 250
   updates_per_step: 0.5
   online_capacity: 100000
+  log_every: 500
+  checkpoint_every: 2500
 eval:
   every: 2500
   episodes: 5
-checkpoint_every: 2500
-log_every: 500

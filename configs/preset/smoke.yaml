@@ -27,13 +27,15 @@ schedule:
 offline:
   model_steps: 200
   bc_steps: 200
+  log_every: 100
+  checkpoint_every: 500
 online:
   total_steps: 1000
   frames_per_batch: 100
   updates_per_step: 0.5
   online_capacity: 10000
+  log_every: 100
+  checkpoint_every: 500
 eval:
   every: 500
   episodes: 2
-checkpoint_every: 500
-log_every: 100

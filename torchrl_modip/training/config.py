@@ -225,6 +225,8 @@ class OfflineConfig:
     pretrain: bool = True
     model_steps: int = 100_000  # [ours] world model + critic updates (the paper gives none)
     bc_steps: int = 100_000  # [ours] DP behaviour-cloning updates
+    log_every: int = 1000  # [ours] updates between training-metric log lines
+    checkpoint_every: int = 50_000  # [ours] updates between checkpoints (and after each stage)
 
 
 @dataclass(frozen=True)
@@ -244,6 +246,8 @@ class OnlineConfig:
     ray_address: str | None = None
     updates_per_step: float = 1.0  # [TD-MPC2] gradient updates per env step
     online_capacity: int = 1_000_000  # [TD-MPC2] online buffer size
+    log_every: int = 1000  # [ours] env steps between training-metric log lines
+    checkpoint_every: int = 50_000  # [ours] env steps between checkpoints
 
 
 @dataclass(frozen=True)
@@ -277,8 +281,6 @@ class TrainConfig:
     runs_root: str = "runs"  # runs go to <runs_root>/<task>-<preset>-<ablation>-s<seed>/<time>
     run_dir: str | None = None  # explicit run directory (also: which run resume=true continues)
     resume: bool = False  # continue the latest (or run_dir's) run from its last checkpoint
-    checkpoint_every: int = 50_000  # env steps (offline: updates) between checkpoints
-    log_every: int = 1000  # env steps (offline: updates) between training-metric log lines
     progress: bool = True  # tqdm progress bars
 
     @classmethod
@@ -315,12 +317,19 @@ def _upgrade(data: Any) -> Any:
     """``data`` in the current keys, from a config an earlier version wrote.
 
     ``policy.prior: diffusion|mlp`` is ``policy.kind: diffusion|gaussian`` (it names the
-    actor, not the planner's prior). ``task.sparse`` (before it was read from ``envs.TASKS``)
-    is accepted when it agrees with the task, so old checkpoints resume; otherwise it is a
-    contradiction, reported as one line.
+    actor, not the planner's prior). Top-level ``log_every``/``checkpoint_every`` counted
+    updates offline and env steps online: their value goes to both sections' keys.
+    ``task.sparse`` (before it was read from ``envs.TASKS``) is accepted when it agrees with
+    the task, so old checkpoints resume; otherwise it is a contradiction, reported as one line.
     """
     if not isinstance(data, dict):
         return data
+    for key in ("log_every", "checkpoint_every"):
+        if key in data:
+            data = dict(data)
+            value = data.pop(key)
+            for section in ("offline", "online"):
+                data[section] = {key: value, **data.get(section, {})}
     policy = data.get("policy")
     if isinstance(policy, dict) and "prior" in policy and "kind" not in policy:
         policy = dict(policy)
@@ -456,8 +465,10 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("eval.every", lambda v: v > 0, _POSITIVE),
     ("eval.episodes", lambda v: v is None or v > 0, _POSITIVE),
     ("eval.modes", lambda v: set(v) <= {"policy", "planner"}, "may only hold policy, planner"),
-    ("checkpoint_every", lambda v: v > 0, _POSITIVE),
-    ("log_every", lambda v: v > 0, _POSITIVE),
+    ("offline.log_every", lambda v: v > 0, _POSITIVE),
+    ("offline.checkpoint_every", lambda v: v > 0, _POSITIVE),
+    ("online.log_every", lambda v: v > 0, _POSITIVE),
+    ("online.checkpoint_every", lambda v: v > 0, _POSITIVE),
     ("device", lambda v: v == "cpu" or v.startswith(("cuda", "mps")), "must be cpu, cuda[:i], mps"),
 ]
 

@@ -18,7 +18,7 @@ Stages, in order, each resumable from a checkpoint taken inside it:
    model loss, and the DP distillation of the planner's chunks with the frozen-BC regulariser
    weighted by ``lambda(t)`` (Eq. (5), App. C). Both schedules count online updates.
    Evaluation every ``eval.every`` env steps (policy alone and planner, deterministic, on their
-   own env instance); checkpoints every ``checkpoint_every`` env steps.
+   own env instance); checkpoints every ``online.checkpoint_every`` env steps.
 5. ``done``: final evaluation, ``results.json``, ``learning_curve.png``.
 
 A resumed run restores every network, target, optimizer, the online buffer, the counters and
@@ -366,13 +366,13 @@ class MODIPTrainer:
                 state.stage_step += 1
                 bar.update()
                 before, end = state.stage_step - 1, state.stage_step == steps
-                if end or due(before, state.stage_step, cfg.log_every):
+                if end or due(before, state.stage_step, cfg.offline.log_every):
                     means = _mean(logs)
                     self._log(f"pretrain_{stage}", means, state.stage_step)
                     bar.set_postfix(loss=f"{sum(means.values()):.3f}")
                     logs.clear()
                 if not end:
-                    if due(before, state.stage_step, cfg.checkpoint_every):
+                    if due(before, state.stage_step, cfg.offline.checkpoint_every):
                         self.save()
                     self._stop_if_signalled()
 
@@ -424,13 +424,13 @@ class MODIPTrainer:
                 bar.update(state.env_steps - before)
 
                 end = state.env_steps >= cfg.online.total_steps
-                if end or due(before, state.env_steps, cfg.log_every):
+                if end or due(before, state.env_steps, cfg.online.log_every):
                     self._log("train", self._train_metrics(logs), state.env_steps)
                     logs.clear()
                 if end or due(before, state.env_steps, cfg.eval.every):
                     self._eval_online()
                 if not end:
-                    if due(before, state.env_steps, cfg.checkpoint_every):
+                    if due(before, state.env_steps, cfg.online.checkpoint_every):
                         self.save()
                     self._stop_if_signalled()
         finally:
