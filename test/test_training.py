@@ -128,6 +128,7 @@ def test_config_defaults_are_appendix_d():
         ({"task": {"name": "nope"}}, "task.name"),
         ({"task": {"sparse": True}}, "task.sparse"),
         ({"online": {"total_steps": 150, "frames_per_batch": 100}}, "online.total_steps"),
+        ({"online": {"frames_per_batch": 1000, "num_envs": 3}}, "online.frames_per_batch"),
     ],
 )
 def test_config_errors_are_one_line_naming_the_key(data, key):

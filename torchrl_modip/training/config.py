@@ -498,6 +498,11 @@ def _check_ranges(cfg: TrainConfig) -> None:
             f"online.total_steps: must be a multiple of online.frames_per_batch "
             f"({cfg.online.frames_per_batch}), got {cfg.online.total_steps}"
         )
+    if cfg.online.frames_per_batch % cfg.online.num_envs:  # each env steps as often
+        raise ConfigError(
+            f"online.frames_per_batch: must be a multiple of online.num_envs "
+            f"({cfg.online.num_envs}), got {cfg.online.frames_per_batch}"
+        )
 
 
 def register_configs() -> None:
