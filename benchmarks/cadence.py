@@ -36,7 +36,8 @@ def _offline_data(steps: int = 2000):
     """Offline part of the buffer: random hopper episodes (its content does not matter here)."""
     env = make_env("hopper", seed=0)
     data = env.rollout(steps, break_when_any_done=False)
-    data.set("episode", data.get(("next", "done")).long().cumsum(0).squeeze(-1))
+    done = data.get(("next", "done")).long().squeeze(-1)
+    data.set("episode", done.cumsum(0) - done)  # a done step still belongs to its episode
     return data
 
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_training import TINY_SIZES
 
 from torchrl_modip import evaluate as evaluate_cli
 from torchrl_modip import train
@@ -22,19 +23,7 @@ from torchrl_modip.collect import collect
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "examples" / "modip_d4rl.py"
 
-TINY = [
-    "preset=smoke",
-    "offline.model_steps=10",
-    "offline.bc_steps=10",
-    "eval.episodes=1",
-    "task.max_episode_steps=20",
-    "optim.batch_size=8",
-    "planner.num_samples=16",
-    "planner.num_elites=4",
-    "planner.num_prior_samples=4",
-    "planner.iterations=1",
-    "progress=false",
-]
+TINY = ["preset=smoke", *TINY_SIZES]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
 
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from test_training import TINY_SIZES
 
 from torchrl_modip import train
 from torchrl_modip.collect import collect
@@ -22,19 +23,10 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
 # The smoke preset shrunk further so that one run takes seconds on one thread.
 TINY = [
     "preset=smoke",
-    "offline.model_steps=10",
-    "offline.bc_steps=10",
+    *TINY_SIZES,
     "online.total_steps=20",
     "online.frames_per_batch=20",
     "eval.every=20",
-    "eval.episodes=1",
-    "task.max_episode_steps=20",
-    "optim.batch_size=8",
-    "planner.num_samples=16",
-    "planner.num_elites=4",
-    "planner.num_prior_samples=4",
-    "planner.iterations=1",
-    "progress=false",
     "task.download=false",
     "task.collect_episodes=1",
 ]

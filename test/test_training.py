@@ -47,25 +47,29 @@ from torchrl_modip.training.config import PlannerConfig, TaskConfig
 from torchrl_modip.training.trainer import _make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-# Shrinks the smoke preset further so each run takes seconds on one thread.
-TINY = [
+# Shrinks the smoke preset's sizes so each run takes seconds on one thread (every test module
+# that trains starts from these).
+TINY_SIZES = [
     "offline.model_steps=10",
     "offline.bc_steps=10",
-    "online.total_steps=40",
-    "online.frames_per_batch=20",
-    "eval.every=40",
     "eval.episodes=1",
     "task.max_episode_steps=20",
-    "offline.checkpoint_every=20",
-    "offline.log_every=20",
-    "online.checkpoint_every=20",
-    "online.log_every=20",
     "optim.batch_size=8",
     "planner.num_samples=16",
     "planner.num_elites=4",
     "planner.num_prior_samples=4",
     "planner.iterations=1",
     "progress=false",
+]
+TINY = [
+    *TINY_SIZES,
+    "online.total_steps=40",
+    "online.frames_per_batch=20",
+    "eval.every=40",
+    "offline.checkpoint_every=20",
+    "offline.log_every=20",
+    "online.checkpoint_every=20",
+    "online.log_every=20",
 ]
 
 
