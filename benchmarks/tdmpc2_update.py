@@ -150,7 +150,7 @@ def main() -> None:
     torch.manual_seed(0)
     keep_freed_memory()
 
-    trainer = make_trainer("paper", load_dataset(args.root), f"{args.root}/run_vs_tdmpc2", False)
+    trainer = make_trainer("paper", load_dataset(args.root), f"{args.root}/run_vs_tdmpc2", "now")
     agents = {"TD-MPC2 `_update`": make_tdmpc2(args.tdmpc2, episodic=False)}
     if args.episodic:
         agents["TD-MPC2 `_update`, episodic"] = make_tdmpc2(args.tdmpc2, episodic=True)

@@ -11,8 +11,10 @@ in one process:
 - ``model``: the world-model + critic step alone, ``policy``: the DP step alone, ``reg sample``:
   drawing the regulariser's chunks from the frozen BC policy (part of ``policy``).
 
-Variants: ``now`` (the library as it is: multi-tensor Adam, our Mish) and ``before``
-(per-tensor Adam and ATen's Mish, the path before this benchmark existed). Thread CPU time is
+Variants: ``now`` (the library as it is: multi-tensor Adam, our Mish), ``before``
+(per-tensor Adam and ATen's Mish, the path before this benchmark existed) and ``stored``
+(``now`` with ``online.reg_targets=stored``: the regulariser's chunks drawn once per stored
+step, so the update does not sample the frozen BC policy). Thread CPU time is
 reported beside wall time: on a shared VM a preempted process loses wall time, not CPU time.
 
     python benchmarks/update.py [--size quick|paper] [--threads 1] [--rounds 20]
@@ -32,6 +34,7 @@ from torchrl_modip.data import DatasetError, load_minari
 from torchrl_modip.nn import Mish
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import MODIPTrainer, TrainConfig
+from torchrl_modip.training.trainer import REG_TARGET_KEY
 
 SIZES = {  # the presets' network and batch sizes (configs/preset/*.yaml, config.yaml)
     "quick": {"model": {"enc_dim": 128, "mlp_dim": 256}, "policy": {"emb_dim": 128}, "bs": 128},
@@ -49,7 +52,10 @@ def load_dataset(root: str):
         return load_minari(dataset_id, root=root)
 
 
-def make_trainer(size: str, dataset, run_dir: str, before: bool) -> MODIPTrainer:
+VARIANTS = ("now", "before", "stored")
+
+
+def make_trainer(size: str, dataset, run_dir: str, variant: str) -> MODIPTrainer:
     s = SIZES[size]
     cfg = TrainConfig.from_dict(
         {
@@ -57,6 +63,7 @@ def make_trainer(size: str, dataset, run_dir: str, before: bool) -> MODIPTrainer
             "policy": s["policy"],
             "optim": {"batch_size": s["bs"], "precision": "float32"},
             "planner": {"precision": "float32", "compile": False},
+            "online": {"reg_targets": "stored" if variant == "stored" else "fresh"},
             "progress": False,
             "logger": "none",
         }
@@ -64,8 +71,12 @@ def make_trainer(size: str, dataset, run_dir: str, before: bool) -> MODIPTrainer
     trainer = MODIPTrainer(cfg, dataset=dataset, run_dir=run_dir)
     trainer.agent.freeze_bc()
     trainer._build_distill_loss()
-    trainer.buffer.extend(dataset[: 5 * s["bs"]].clone())  # online part: beta(t) of the run
-    if before:
+    trainer._prepare_reg_targets()
+    online = dataset[: 5 * s["bs"]].clone()  # online part: beta(t) of the run
+    if variant == "stored":
+        online.set(REG_TARGET_KEY, trainer._reg_targets(online))
+    trainer.buffer.extend(online)
+    if variant == "before":
         for module in trainer.agent.modules():
             for name, child in module.named_children():
                 if isinstance(child, Mish):
@@ -93,8 +104,7 @@ def main() -> None:
     keep_freed_memory()
     dataset = load_dataset(args.root)
     trainers = {
-        name: make_trainer(args.size, dataset, f"{args.root}/run_{name}", name == "before")
-        for name in ("now", "before")
+        name: make_trainer(args.size, dataset, f"{args.root}/run_{name}", name) for name in VARIANTS
     }
     results: dict[tuple[str, str], list[tuple[float, float]]] = {}
     for _ in range(args.rounds):
@@ -110,22 +120,30 @@ def main() -> None:
                     z, 1
                 ),
             }
+            if name == "stored":
+                del parts["reg sample"]
             for part, fn in parts.items():
                 results.setdefault((name, part), []).append(timed(fn))
 
     skip = min(3, args.rounds - 1)  # warm-up rounds
     print(f"size={args.size} threads={args.threads} rounds={args.rounds} (median after warm-up)")
-    print("| part | now wall ms | now cpu ms | before wall ms | before cpu ms | before/now (cpu) |")
+    print("cpu ms (wall ms); the ratios are of cpu times")
+    print("| part | now | before | before/now | stored | now/stored |")
     print("|---|---|---|---|---|---|")
     for part in ("full", "model", "policy", "reg sample"):
-        row = []
-        for name in ("now", "before"):
-            values = results[(name, part)][skip:]
-            row += [1e3 * statistics.median(v[0] for v in values)]
-            row += [1e3 * statistics.median(v[1] for v in values)]
+        cpu, cells = {}, {}
+        for name in VARIANTS:
+            values = results.get((name, part), [])[skip:]
+            if not values:  # a stored-target update samples nothing
+                cells[name] = "—"
+                continue
+            wall = 1e3 * statistics.median(v[0] for v in values)
+            cpu[name] = 1e3 * statistics.median(v[1] for v in values)
+            cells[name] = f"{cpu[name]:.1f} ({wall:.1f})"
+        stored = f"{cpu['now'] / cpu['stored']:.2f}x" if "stored" in cpu else "—"
         print(
-            f"| {part} | {row[0]:.1f} | {row[1]:.1f} | {row[2]:.1f} | {row[3]:.1f} | "
-            f"{row[3] / row[1]:.2f}x |"
+            f"| {part} | {cells['now']} | {cells['before']} | {cpu['before'] / cpu['now']:.2f}x | "
+            f"{cells['stored']} | {stored} |"
         )
 
 

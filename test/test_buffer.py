@@ -333,6 +333,38 @@ def test_memmap_storage(tmp_path):
     assert any((tmp_path / "offline").iterdir()) and any((tmp_path / "online").iterdir())
 
 
+@pytest.mark.parametrize("storage", ["lazy", "memmap"])
+def test_offline_entry_is_stored_and_required_online(storage, tmp_path):
+    """``add_offline_entry`` gives every offline step ``fn`` of itself, draws the same
+    sequences as before, and from then on an online batch without the entry is refused."""
+    plain, with_entry = (
+        make_buffer(chunk_len=2, beta0=0.5, seed=3, storage=storage, scratch_dir=str(tmp_path / n))
+        for n in ("plain", "with_entry")
+    )
+    with_entry.add_offline_entry("twice", lambda steps: 2 * steps["observation"], chunk_size=7)
+    assert "twice" in with_entry.step_keys and "twice" not in plain.step_keys
+    stored = with_entry.offline_buffer[:]
+    assert torch.equal(stored["twice"], 2 * stored["observation"])
+    for step in (0, 1):
+        a, b = plain.sample(step), with_entry.sample(step)
+        assert (a == b.exclude("twice")).all()
+        assert torch.equal(b["twice"], 2 * b["observation"])
+    streams = env_streams(2, 30, seed=1)
+    with pytest.raises(KeyError, match="twice"):
+        with_entry.extend(streams)
+    streams["twice"] = 2 * streams["observation"]
+    with_entry.extend(streams)
+    batch = with_entry.sample(0)
+    assert int(batch["is_online"][:, 0].sum()) == 16
+    assert torch.equal(batch["twice"], 2 * batch["observation"])
+    with pytest.raises(ValueError, match="already hold"):
+        with_entry.add_offline_entry("twice", lambda steps: steps["observation"])
+    # an online part written without the entry cannot be given it afterwards
+    plain.extend(env_streams(2, 30, seed=1))
+    with pytest.raises(ValueError, match="written without 'twice'"):
+        plain.add_offline_entry("twice", lambda steps: 2 * steps["observation"])
+
+
 def test_slice_sampler_needs_no_torchrl_extension(monkeypatch):
     # Importing a module mapped to None raises ImportError: any use of the C++ extension fails.
     monkeypatch.setitem(sys.modules, "torchrl._torchrl", None)

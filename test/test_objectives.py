@@ -467,6 +467,24 @@ def test_bc_regulariser_samples_frozen_policy_and_scales():
     assert loss.out_keys == ["loss_diffusion", "loss_diffusion_reg"]
 
 
+def test_bc_regulariser_reads_stored_targets_without_sampling():
+    """With ``a_reg`` in the input (drawn when the step was stored) the frozen policy is not
+    sampled and the regulariser is the policy's loss on those chunks."""
+    actor = _actor("diffusion")
+    reg = copy.deepcopy(actor)
+    get_chunk_policy(reg).sample_chunks = None  # any sampling would fail
+    loss = DiffusionBCLoss(actor, reg_actor=reg, reg_coef=0.5)
+    td = _bc_batch().exclude("bc_latent")
+    td["bc_action_chunk"] = torch.rand(8, 2, ACT) * 2 - 1
+    torch.manual_seed(0)
+    out = loss(td)
+    policy = get_chunk_policy(actor)
+    torch.manual_seed(0)
+    policy.bc_loss(td["latent"], td["action_chunk"])  # the data term draws first
+    expected = 0.5 * policy.bc_loss(td["latent"], td["bc_action_chunk"])
+    torch.testing.assert_close(out["loss_diffusion_reg"], expected)
+
+
 def test_bc_regulariser_must_be_a_copy():
     actor = _actor("gaussian")
     with pytest.raises(ValueError, match="shares parameters"):

@@ -440,6 +440,32 @@ def test_resume_continues_to_the_same_final_step(minari_root, tmp_path):
     assert first["state"]["updates"] == resumed.state.updates
 
 
+def test_stored_regulariser_targets(minari_root, tmp_path):
+    """``online.reg_targets=stored``: every offline and online step carries a chunk drawn from
+    the frozen BC policy, the updates use it without sampling that policy, a resumed run
+    draws the offline ones again, and a resume may not switch back to ``fresh``."""
+    cfg = hopper_cfg(
+        minari_root, tmp_path, "run_dir=" + str(tmp_path / "run"), "online.reg_targets=stored"
+    )
+    trainer = MODIPTrainer(cfg)
+    trainer.train()
+    key, chunk = "bc_action_chunk", (cfg.policy.chunk, trainer.agent.action_dim)
+    for part in (trainer.buffer.offline_buffer, trainer.buffer.online_buffer):
+        targets = part[:][key]
+        assert targets.shape[-2:] == chunk and targets.abs().max() <= 1.0
+        assert targets.std() > 0
+    trainer.distill_loss.reg_policy.sample_chunks = None  # an update that sampled would fail
+    assert torch.isfinite(trainer._online_update()["loss_diffusion_reg"])
+
+    longer = cfg.replace(resume=True, **{"online.total_steps": 60})
+    resumed = MODIPTrainer(longer)
+    assert resumed.train()["env_steps"] == 60
+    assert key in resumed.buffer.step_keys and key in resumed.buffer.online_buffer[:].keys()
+    fresh = longer.replace(**{"online.reg_targets": "fresh", "online.total_steps": 80})
+    with pytest.raises(ConfigError, match="online.reg_targets=stored"):
+        MODIPTrainer(fresh).train()
+
+
 @pytest.mark.slow
 def test_multi_env_collection(minari_root, tmp_path):
     """``online.num_envs=2``: both envs step in one process and are planned for in one batched

@@ -6,7 +6,6 @@ offline:
   bc_steps: 100000
 online:
   total_steps: 1000000
-  frames_per_batch: 1000
   updates_per_step: 1.0
 eval:
   every: 50000

@@ -33,7 +33,6 @@ offline:
   checkpoint_every: 2500
 online:
   total_steps: 10000
-  frames_per_batch: 250
   updates_per_step: 0.5
   online_capacity: 100000
   log_every: 500

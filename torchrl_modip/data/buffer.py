@@ -34,6 +34,7 @@ first id not yet used when the buffer was restored, which its ``state_dict`` car
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -346,6 +347,49 @@ class OfflineOnlineBuffer:
                 online.set_rng(self._generator)
         if state["generator"] is not None and self._generator is not None:
             self._generator.set_state(state["generator"])
+
+    def add_offline_entry(
+        self,
+        key: NestedKey,
+        fn: Callable[[TensorDictBase], torch.Tensor],
+        *,
+        chunk_size: int = 8192,
+    ) -> None:
+        """Adds the per-step entry ``key`` to every offline step and requires it of every later
+        online batch: ``fn(steps)`` maps stored steps ``[n]`` to a tensor ``[n, ...]`` and is
+        called on chunks of ``chunk_size`` steps.
+
+        For values computed once per step by something trained after the buffer was built
+        (MODIP: the frozen BC policy's regulariser targets, drawn when fine-tuning starts). The
+        offline part is rebuilt with the entry, since TorchRL storages take no new entry in
+        place (memory-mapped ones are locked); sampling goes on with the same generator and
+        draws the same sequences. An online part written before (a resumed run) must hold the
+        entry already.
+        """
+        if key in self._step_keys:
+            raise ValueError(f"The buffer's steps already hold {key!r}.")
+        for name, stored in (
+            ("online part", None if self._online is None else self._online.storage[:1]),
+            ("held-back online steps", self._pending),
+        ):
+            if stored is not None and key not in stored.keys(True):
+                raise ValueError(
+                    f"The buffer's {name} was written without {key!r}, so it cannot be added "
+                    "now; keep the setting that decides it unchanged when a run resumes."
+                )
+        n = len(self._offline)
+        steps = self._offline.storage[:n].clone()
+        steps.set(key, torch.cat([fn(steps[i : i + chunk_size]) for i in range(0, n, chunk_size)]))
+        self._step_keys = (*self._step_keys, key)
+        self._dtypes[key] = steps.get(key).dtype
+        # a new scratch folder: the old memory-mapped files stay in use until this returns
+        self._offline = self._make_buffer(n, ndim=1, name=f"offline{len(self._step_keys)}")
+        self._offline.extend(steps)
+
+    @property
+    def step_keys(self) -> tuple[NestedKey, ...]:
+        """The per-step entries stored from the offline data and required of online batches."""
+        return self._step_keys
 
     @property
     def offline_buffer(self) -> ReplayBuffer:

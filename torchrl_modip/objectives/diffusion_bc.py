@@ -42,6 +42,10 @@ class DiffusionBCLoss(LossModule):
     * ``reg_cond`` (default ``"bc_latent"``; read only with a ``reg_actor``): the frozen BC
       policy's condition, ``z_BC = h_BC(s)`` from the encoder frozen with it. The BC policy is
       frozen whole, so its targets ``a_reg`` do not drift as the online encoder trains.
+    * ``reg_chunk`` (default ``"bc_action_chunk"``; optional): ``a_reg`` drawn beforehand. When
+      the input holds it, it is used as is and the BC policy is not sampled (``reg_cond`` is
+      then not read): the frozen policy's samples for a stored state never change in
+      distribution, so they can be drawn once when the step is stored.
     * ``action_chunk`` (default ``"action_chunk"``): target chunks ``[B, H_pi, A]`` (one episode,
       padded at its end by repeating the last action; see ``torchrl_modip.data.add_action_chunks``).
 
@@ -57,11 +61,13 @@ class DiffusionBCLoss(LossModule):
         Attributes:
             cond: condition of the trained policy. Defaults to ``"latent"``.
             reg_cond: condition of the frozen BC policy. Defaults to ``"bc_latent"``.
+            reg_chunk: ``a_reg`` drawn beforehand (optional). Defaults to ``"bc_action_chunk"``.
             action_chunk: target action chunks. Defaults to ``"action_chunk"``.
         """
 
         cond: NestedKey = "latent"
         reg_cond: NestedKey = "bc_latent"
+        reg_chunk: NestedKey = "bc_action_chunk"
         action_chunk: NestedKey = "action_chunk"
 
     tensor_keys: _AcceptedKeys
@@ -120,9 +126,11 @@ class DiffusionBCLoss(LossModule):
             # L_DP(a_data): the policy's own loss (Eq. (4) for the DP) on the replay's chunks
             out["loss_diffusion"] = self.chunk_policy.bc_loss(cond, chunk)
             if self.reg_policy is not None:
-                with torch.no_grad():
-                    reg_cond = read_key(self, tensordict, "reg_cond")
-                    reg_chunk = self.reg_policy.sample_chunks(reg_cond, 1)[:, 0]
+                reg_chunk = tensordict.get(self.tensor_keys.reg_chunk, None)
+                if reg_chunk is None:
+                    with torch.no_grad():
+                        reg_cond = read_key(self, tensordict, "reg_cond")
+                        reg_chunk = self.reg_policy.sample_chunks(reg_cond, 1)[:, 0]
                 # Eq. (5): + lambda(t) L_DP(a_reg), a_reg sampled from the frozen BC policy
                 out["loss_diffusion_reg"] = self.reg_coef * self.chunk_policy.bc_loss(
                     cond, reg_chunk

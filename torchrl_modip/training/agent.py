@@ -19,6 +19,7 @@ from torchrl_modip.envs import task_info
 from torchrl_modip.modules import (
     Critic,
     LatentWorldModel,
+    get_chunk_policy,
     make_diffusion_actor,
     make_gaussian_actor,
 )
@@ -84,6 +85,13 @@ class MODIPAgent(nn.Module):
     def bc_encode(self) -> TensorDictModule:
         """``observation -> "bc_latent"``: the frozen BC encoder (the regulariser's condition)."""
         return TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["bc_latent"])
+
+    @torch.no_grad()
+    def bc_targets(self, observation: torch.Tensor) -> torch.Tensor:
+        """One chunk ``[..., H_pi, A]`` per observation from the frozen BC policy through its
+        frozen encoder: Eq. (5)'s ``a_reg``, drawn ahead of the updates that use it."""
+        latent = self._frozen("bc_encoder")(observation)
+        return get_chunk_policy(self._frozen("bc_actor")).sample_chunks(latent, 1)[..., 0, :, :]
 
     def policy(self, bc: bool = False) -> TensorDictModuleBase:
         """``observation -> latent -> action``: the actor alone (evaluation mode ``policy``),

@@ -237,14 +237,21 @@ class OnlineConfig:
     learner updates; ``ray``: one Ray actor per env (``ray_address``: ``None`` starts a local
     Ray, ``"auto"`` or ``"host:port"`` joins a running cluster). With ``sync`` and ``async``,
     ``num_envs`` envs are stepped in one process and planned for in one batched call.
+
+    ``reg_targets``: where Eq. (5)'s ``a_reg`` comes from. ``fresh`` (as written): sampled from
+    the frozen BC policy at every update. ``stored``: drawn once per step, for the offline steps
+    when fine-tuning starts and for each online step when it is stored; the frozen policy's
+    samples for a state never change in distribution, and updates skip the sampling (17–27 %
+    of one). Fixed when a run starts: a resumed run keeps it.
     """
 
     total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
-    frames_per_batch: int = 1000  # [ours] env steps per collector batch, then its updates
+    frames_per_batch: int = 10  # [ours] env steps per collector batch, then its updates (README)
     num_envs: int = 1  # [ours]
     collector: Literal["sync", "async", "ray"] = "sync"
     ray_address: str | None = None
     updates_per_step: float = 1.0  # [TD-MPC2] gradient updates per env step
+    reg_targets: Literal["fresh", "stored"] = "fresh"  # [ours]
     online_capacity: int = 1_000_000  # [TD-MPC2] online buffer size
     log_every: int = 1000  # [ours] env steps between training-metric log lines
     checkpoint_every: int = 50_000  # [ours] env steps between checkpoints

@@ -68,7 +68,7 @@ from torchrl_modip.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_modip.training.collection import OnlineCollector
-from torchrl_modip.training.config import TaskConfig, TrainConfig
+from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig
 from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
 from torchrl_modip.training.factories import Factories
@@ -87,6 +87,8 @@ from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 from torchrl_modip.training.timing import Timer, due
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
+# Eq. (5)'s a_reg stored with each step (online.reg_targets=stored); DiffusionBCLoss's reg_chunk
+REG_TARGET_KEY = DiffusionBCLoss.default_keys.reg_chunk
 
 
 @dataclass
@@ -397,6 +399,7 @@ class MODIPTrainer:
         self._build_distill_loss()
         if state.env_steps >= cfg.online.total_steps:
             return
+        self._prepare_reg_targets()
         collector, planner = self._make_collector()
         untime_planner = self.timer.time_calls(planner, "planning_s")  # in-process (sync) only
         collector.sync(state.updates)
@@ -438,9 +441,33 @@ class MODIPTrainer:
             collector.shutdown()
             untime_planner()
 
+    def _prepare_reg_targets(self) -> None:
+        """``online.reg_targets=stored``: Eq. (5)'s ``a_reg`` for every offline step, drawn once
+        from the frozen BC policy (again after a resume: the offline part is rebuilt)."""
+        online = self.buffer.online_buffer
+        if self.cfg.online.reg_targets == "fresh":
+            if online is not None and REG_TARGET_KEY in online.storage[:1].keys(True):
+                raise ConfigError(
+                    "online.reg_targets=fresh, but this run stored its online steps with their "
+                    "regulariser targets; resume it with online.reg_targets=stored"
+                )
+            return
+        if REG_TARGET_KEY not in self.buffer.step_keys:
+            with self.timer("reg_targets_s"):
+                self.buffer.add_offline_entry(REG_TARGET_KEY, self._reg_targets)
+
+    def _reg_targets(self, steps: TensorDictBase) -> torch.Tensor:
+        with self._autocast():
+            chunks = self.agent.bc_targets(steps.get("observation").to(self.device))
+        return chunks.float().cpu()
+
     def _store(self, batch: TensorDictBase, logs: dict[str, list]) -> None:
         """Add a collector batch to the online buffer and count its steps, episodes, errors."""
-        self.buffer.extend(batch.cpu())
+        batch = batch.cpu()
+        if REG_TARGET_KEY in self.buffer.step_keys:
+            with self.timer("reg_targets_s"):
+                batch.set(REG_TARGET_KEY, self._reg_targets(batch))
+        self.buffer.extend(batch)
         self.state.env_steps += batch.numel()
         self.state.env_errors += int(batch.get(("next", "env_error")).sum())
         logs["staleness_updates"].append(OnlineCollector.staleness(batch, self.state.updates))
@@ -491,13 +518,16 @@ class MODIPTrainer:
 
     def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
         """One chunk-policy step on the first step of each slice, conditioned on ``h(s)``; the
-        frozen BC policy of the regulariser reads its own frozen encoder's ``h_BC(s)``."""
+        frozen BC policy of the regulariser reads its own frozen encoder's ``h_BC(s)``, or its
+        targets come stored with the steps."""
         first = batch[:, 0]
         obs = first.get("observation")
         td = TensorDict({"action_chunk": first.get("action_chunk")}, batch_size=first.batch_size)
         with torch.no_grad(), self._autocast():
             td.set("latent", self.agent.world_model.encode(obs))
-            if loss_module.reg_policy is not None:
+            if REG_TARGET_KEY in first.keys():  # online.reg_targets=stored
+                td.set(REG_TARGET_KEY, first.get(REG_TARGET_KEY))
+            elif loss_module.reg_policy is not None:
                 td.set("bc_latent", self.agent.bc_encoder(obs))
         with self._autocast():
             out = loss_module(td)
