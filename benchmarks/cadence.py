@@ -1,11 +1,11 @@
 """What a finer update cadence costs: the online loop's own work per env step.
 
 ``online.frames_per_batch`` env steps are collected between two update rounds (TD-MPC2 updates
-after every step: 1; the quick preset: 250; the paper preset: 1000). A smaller batch means more
-collector iterations, buffer writes and weight syncs per env step. This script runs the
-trainer's :class:`~torchrl_modip.training.collection.OnlineCollector` on hopper with a uniform
-random policy (so neither planning nor updates are in the figure) and stores each batch in an
-:class:`~torchrl_modip.data.OfflineOnlineBuffer` as the trainer does, in interleaved rounds, and
+after every step: 1; the default: 10, once 250 in the quick preset and 1000 in the paper one).
+A smaller batch means more collector iterations, buffer writes and weight syncs per env step. This
+script runs the trainer's :class:`~torchrl_modip.training.collection.OnlineCollector` on hopper with
+a uniform random policy (so neither planning nor updates are in the figure) and stores each batch in
+an :class:`~torchrl_modip.data.OfflineOnlineBuffer` as the trainer does, in interleaved rounds, and
 reports the median thread CPU time per env step of collection + storage + sync. Compare it with
 the planner's time per env step (``benchmarks/multi_env.py``: tens of ms) and an update's
 (``benchmarks/update.py``).

@@ -150,7 +150,9 @@ def main() -> None:
     torch.manual_seed(0)
     keep_freed_memory()
 
-    trainer = make_trainer("paper", load_dataset(args.root), f"{args.root}/run_vs_tdmpc2", "now")
+    dataset = load_dataset(args.root)
+    trainer = make_trainer("paper", dataset, f"{args.root}/run_vs_tdmpc2", "now")
+    stored = make_trainer("paper", dataset, f"{args.root}/run_vs_tdmpc2_stored", "stored")
     agents = {"TD-MPC2 `_update`": make_tdmpc2(args.tdmpc2, episodic=False)}
     if args.episodic:
         agents["TD-MPC2 `_update`, episodic"] = make_tdmpc2(args.tdmpc2, episodic=True)
@@ -162,7 +164,11 @@ def main() -> None:
             trainer._model_update(batch)
             trainer._policy_update(batch, trainer.distill_loss)
 
-        return {"MODIP full online update": trainer._online_update, "MODIP no sample": no_sample}
+        return {
+            "MODIP full online update": trainer._online_update,
+            "MODIP no sample": no_sample,
+            "MODIP full online update, `online.reg_targets=stored`": stored._online_update,
+        }
 
     results: dict[str, list[tuple[float, float]]] = {}
     for r in range(args.warmup + args.rounds):
