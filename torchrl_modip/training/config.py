@@ -241,8 +241,8 @@ class OnlineConfig:
     ``reg_targets``: where Eq. (5)'s ``a_reg`` comes from. ``fresh`` (as written): sampled from
     the frozen BC policy at every update. ``stored``: drawn once per step, for the offline steps
     when fine-tuning starts and for each online step when it is stored; the frozen policy's
-    samples for a state never change in distribution, and updates skip the sampling (17–27 %
-    of one). Fixed when a run starts: a resumed run keeps it.
+    samples for a state never change in distribution, and updates skip the sampling (1.28–1.31×
+    faster updates, ``benchmarks/update.py``). Fixed when a run starts: a resumed run keeps it.
     """
 
     total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
