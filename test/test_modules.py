@@ -8,13 +8,16 @@ from tensordict import TensorDict
 from tensordict.nn import InteractionType, TensorDictSequential, set_interaction_type
 
 from torchrl_modip.modules import (
+    POLICY_COND_KEY,
     Critic,
     DiffusionChunkPolicy,
     GaussianChunkPolicy,
     LatentWorldModel,
+    PolicyCondition,
     get_chunk_policy,
     make_diffusion_actor,
     make_gaussian_actor,
+    make_policy_condition,
     squaredcos_cap_v2_betas,
 )
 
@@ -253,3 +256,24 @@ def test_world_model_and_critic_name_a_missing_key():
         world_model(TensorDict(obs=torch.randn(3, 5), batch_size=[3]))
     with pytest.raises(KeyError, match=r"'action'.*keys: latent.*in_keys"):
         critic(TensorDict(latent=torch.randn(3, 10), batch_size=[3]))
+
+
+# ----------------------------------------------------------------------------- policy condition
+def test_policy_condition_modes():
+    """``latent`` passes z through; ``latent+observation`` is ``[z, s]`` and cannot be built
+    without ``s``; in a TensorDictSequential it feeds an actor reading ``policy_cond``."""
+    z, s = torch.randn(5, LAT), torch.randn(5, OBS)
+    latent = PolicyCondition("latent")
+    assert latent(z) is z and latent.dim(LAT, OBS) == LAT and not latent.reads_observation
+    both = PolicyCondition("latent+observation")
+    assert torch.equal(both(z, s), torch.cat([z, s], -1)) and both.dim(LAT, OBS) == LAT + OBS
+    with pytest.raises(ValueError, match="needs the observation"):
+        both(z)
+    with pytest.raises(ValueError, match="condition must be one of"):
+        PolicyCondition("observation")
+    assert make_policy_condition("latent").in_keys == ["latent"]
+    world_model = LatentWorldModel(OBS, ACT, latent_dim=LAT)
+    actor = make_diffusion_actor(LAT + OBS, ACT, in_key=POLICY_COND_KEY, hidden=32, blocks=1)
+    policy = TensorDictSequential(world_model, make_policy_condition(both.mode), actor)
+    out = policy(TensorDict(observation=s, batch_size=[5]))
+    assert torch.equal(out[POLICY_COND_KEY][:, LAT:], s) and out["action"].shape == (5, ACT)

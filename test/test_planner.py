@@ -355,6 +355,36 @@ def test_actor_prior_and_bad_arguments():
         _planner(num_elites=1000)
 
 
+class _ObservationCondition(nn.Module):
+    """A prior condition that reads the observation: ``[z, 2 s]`` (recorded when built)."""
+
+    reads_observation = True
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def forward(self, z, obs=None):
+        self.seen.append(obs)
+        return torch.cat([z, 2 * obs], -1)
+
+
+def test_prior_condition_reads_the_root_observation_only():
+    """The prior is sampled at ``prior_condition(z, s)`` of the real state; a condition that
+    reads the observation refuses the settings that sample the prior at imagined latents."""
+    condition, conds = _ObservationCondition(), []
+    prior = LQRPrior(chunk=4)
+    sample = prior.sample_chunks
+    prior.sample_chunks = lambda cond, n, **kw: conds.append(cond) or sample(cond[:, :4], n)
+    planner = _planner(prior, prior_condition=condition, num_prior_samples=8, horizon=4)
+    planner.plan(X0)
+    assert len(condition.seen) == 1 and torch.equal(condition.seen[0], X0)
+    assert len(conds) == 1 and torch.equal(conds[0], torch.cat([X0, 2 * X0], -1))
+    for bad in ({"horizon": 5}, {"terminal": "q"}):
+        with pytest.raises(ValueError, match="sampled only at the real state"):
+            _planner(LQRPrior(chunk=4), prior_condition=condition, **bad)
+
+
 def test_missing_observation_key_names_it():
     """Issue 9.6: a TD without the observation key fails with a ``KeyError`` that names it."""
     planner = _planner(observation_key="obs")

@@ -22,6 +22,7 @@ from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
 from torchrl_modip.envs import TASKS
 from torchrl_modip.evaluate import run as evaluate_run
+from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.nn import Mish
 from torchrl_modip.objectives import MODIPLoss
 from torchrl_modip.planners import DPGuidedMPPIPlanner
@@ -99,6 +100,9 @@ def hopper_cfg(root: Path, tmp_path: Path, *overrides: str) -> TrainConfig:
 
 
 # ---------------------------------------------------------------------------- config
+_OBS_COND = {"policy": {"condition": "latent+observation"}}
+
+
 def test_config_defaults_are_appendix_d():
     cfg = compose_cfg("preset=paper")
     assert cfg.optim.lr == 3e-4 and cfg.optim.batch_size == 256 and cfg.optim.grad_clip == 10.0
@@ -133,6 +137,10 @@ def test_config_defaults_are_appendix_d():
         ({"task": {"sparse": True}}, "task.sparse"),
         ({"online": {"total_steps": 150, "frames_per_batch": 100}}, "online.total_steps"),
         ({"online": {"frames_per_batch": 1000, "num_envs": 3}}, "online.frames_per_batch"),
+        ({"policy": {"condition": "observation"}}, "policy.condition"),
+        (_OBS_COND | {"planner": {"terminal": "q"}}, "policy.condition"),
+        (_OBS_COND | {"planner": {"horizon": 8}}, "policy.condition"),
+        (_OBS_COND | {"loss": {"policy_coupled_targets": True}}, "policy.condition"),
     ],
 )
 def test_config_errors_are_one_line_naming_the_key(data, key):
@@ -464,6 +472,29 @@ def test_stored_regulariser_targets(minari_root, tmp_path):
     fresh = longer.replace(**{"online.reg_targets": "fresh", "online.total_steps": 80})
     with pytest.raises(ConfigError, match="online.reg_targets=stored"):
         MODIPTrainer(fresh).train()
+
+
+def test_policy_conditioned_on_latent_and_observation(minari_root, tmp_path):
+    """``policy.condition=latent+observation``: the actor, the frozen BC policy and the
+    planner's prior all read ``[h(s), s]``, and the checkpoint acts in every mode."""
+    cfg = hopper_cfg(minari_root, tmp_path, "policy.condition=latent+observation")
+    trainer = MODIPTrainer(cfg)
+    results = trainer.train()
+    agent = trainer.agent
+    _check_run(trainer.run_dir, results, 40)
+    assert get_chunk_policy(agent.actor).cond_dim == cfg.model.latent_dim + agent.obs_dim
+    obs = torch.randn(3, agent.obs_dim)
+    cond = agent.bc_condition(obs)
+    assert torch.equal(cond[:, cfg.model.latent_dim :], obs)
+    seen = []
+    sample = trainer.eval_planner._sample_chunks
+    trainer.eval_planner._sample_chunks = lambda c, n: seen.append(c) or sample(c, n)
+    trainer.eval_planner.plan(obs)
+    assert torch.equal(seen[0][:, cfg.model.latent_dim :], obs)
+    for mode in ("planner", "policy", "bc"):
+        policy = load_policy(trainer.run_dir / "checkpoints" / "last.pt", mode=mode)
+        rollout = make_task_env(cfg.task, seed=1).rollout(5, policy)
+        assert rollout["action"].abs().max() <= 1.0
 
 
 @pytest.mark.slow

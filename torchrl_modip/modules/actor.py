@@ -3,7 +3,8 @@
 A chunk policy is an ``nn.Module`` with ``sample_chunks(cond, n, *, generator=None)``,
 ``deterministic_chunks(cond)``, ``bc_loss(cond, chunk)`` and attributes ``cond_dim``,
 ``action_dim``, ``chunk``. :func:`make_chunk_actor` wraps one so that it writes ``"action"``
-(the chunk's first action) and ``"action_chunk"`` ``[H_π, A]``.
+(the chunk's first action) and ``"action_chunk"`` ``[H_π, A]``. :class:`PolicyCondition` builds
+the condition it reads from the latent (and, optionally, the observation).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import math
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModule
+from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torch import distributions as D
 from torchrl.data import Bounded, Composite
@@ -23,12 +25,68 @@ from torchrl_modip.modules.diffusion import DiffusionChunkPolicy
 from torchrl_modip.modules.gaussian import GaussianChunkPolicy
 
 __all__ = [
+    "POLICY_COND_KEY",
     "ChunkPolicyDistribution",
+    "PolicyCondition",
     "make_chunk_actor",
     "make_diffusion_actor",
     "make_gaussian_actor",
     "get_chunk_policy",
+    "make_policy_condition",
 ]
+
+POLICY_COND_KEY = "policy_cond"  # what MODIP's actors read: PolicyCondition's output
+
+
+class PolicyCondition(nn.Module):
+    """The chunk policy's condition from the latent ``z = h(s)`` and the observation ``s``.
+
+    ``"latent"``: ``z``, the paper's ``ε_φ(a^k, k, h(s))`` (Eq. (4)).
+    ``"latent+observation"``: ``[z, s]``, a departure from the paper. On hopper-medium data a
+    DP cloned on the world model's latent alone never learned to hop (its score fell as BC
+    training went on), while one cloned on ``[z, s]`` matched the data (README, "The comparison
+    grid"). The latent is trained for the model's losses, not to keep what imitation needs.
+    The observation exists only at real states: with it, the policy cannot be sampled at
+    imagined latents (``observation=None`` raises).
+    """
+
+    MODES = ("latent", "latent+observation")
+
+    def __init__(self, mode: str = "latent"):
+        super().__init__()
+        if mode not in self.MODES:
+            raise ValueError(f"condition must be one of {self.MODES}, got {mode!r}")
+        self.mode = mode
+
+    @property
+    def reads_observation(self) -> bool:
+        return self.mode == "latent+observation"
+
+    def dim(self, latent_dim: int, obs_dim: int) -> int:
+        return latent_dim + obs_dim * self.reads_observation
+
+    def forward(self, latent: Tensor, observation: Tensor | None = None) -> Tensor:
+        if not self.reads_observation:
+            return latent
+        if observation is None:
+            raise ValueError(
+                "a latent+observation policy condition needs the observation; it cannot be "
+                "sampled at imagined latents (use policy.condition=latent for that)"
+            )
+        return torch.cat([latent, observation.to(latent.dtype)], dim=-1)
+
+    def extra_repr(self) -> str:
+        return repr(self.mode)
+
+
+def make_policy_condition(
+    mode: str = "latent", *, latent_key: NestedKey = "latent"
+) -> TensorDictModule:
+    """``latent_key`` (and ``"observation"``) ``-> "policy_cond"``: put before an actor built
+    with ``in_key=POLICY_COND_KEY``."""
+    condition = PolicyCondition(mode)
+    in_keys = [latent_key, "observation"] if condition.reads_observation else [latent_key]
+    return TensorDictModule(condition, in_keys=in_keys, out_keys=[POLICY_COND_KEY])
 
 
 class ChunkPolicyDistribution(D.Distribution):

@@ -122,9 +122,13 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         prior: the planner's proposal distribution (the paper's DP prior; "prior" names this
             role only): an actor (``modules.make_diffusion_actor``/``make_gaussian_actor``) or
             the chunk policy inside one, with ``sample_chunks(cond, n) -> [B, n, H_pi, A]``
-            conditioned on the latent; ``None``: pure MPPI.
+            conditioned on ``prior_condition(z, obs)``; ``None``: pure MPPI.
             When ``horizon > H_pi`` a chunk is continued by sampling again at the latent the world
             model predicts after ``H_pi`` steps.
+        prior_condition: builds the prior's condition from the latent and the observation, e.g.
+            :class:`~torchrl_modip.modules.PolicyCondition`; ``None``: the latent. One that
+            ``reads_observation`` can only be sampled at the real state, so it refuses
+            ``horizon > H_pi`` and the ``"q"`` terminal (both sample at imagined latents).
         horizon, num_samples, num_prior_samples, num_elites, iterations: H, N, N_pi, K, I.
         temperature: inverse temperature tau of the elite weights (App. A; paper: 0.01).
         min_std, max_std: clamp of the Gaussian std (TD-MPC2: 0.05, 2).
@@ -162,6 +166,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         action_spec: TensorSpec,
         *,
         prior=None,
+        prior_condition: nn.Module | None = None,
         horizon: int = 4,
         num_samples: int = 512,
         num_prior_samples: int = 24,
@@ -186,6 +191,13 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             raise ValueError(f"terminal must be one of {TERMINALS}, got {terminal!r}")
         if prior is None and (terminal == "q" or policy_only):
             raise ValueError("terminal='q' and policy_only=True need a prior")
+        if prior is not None and getattr(prior_condition, "reads_observation", False):
+            if terminal == "q" or horizon > prior.chunk:
+                raise ValueError(
+                    f"a prior conditioned on the observation is sampled only at the real state: "
+                    f"it needs horizon <= its chunk ({prior.chunk}) and a terminal other than "
+                    f"'q', got horizon={horizon}, terminal={terminal!r}"
+                )
         num_prior_samples = num_prior_samples if prior is not None else 0
         if not 0 <= num_prior_samples <= num_samples or not 0 < num_elites <= num_samples:
             raise ValueError(
@@ -196,6 +208,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         env = _PlanningSpecEnv(observation_key, getattr(world_model, "obs_dim", -1), spec)
         super().__init__(env, action_key=action_key)
         self.world_model, self.critic, self.prior = world_model, critic, prior
+        self.prior_condition = prior_condition
         self.observation_key, self.mean_key = observation_key, mean_key
         self.horizon, self.num_samples, self.num_elites = horizon, num_samples, num_elites
         self.num_prior_samples, self.iterations = num_prior_samples, iterations
@@ -311,10 +324,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         autocast = torch.autocast(obs.device.type, amp, enabled=amp is not None)
         with _eval_mode(self.world_model, self.critic, self.prior), autocast:
             z = self.world_model.encode(obs)
+            cond = None if self.prior is None else self._prior_cond(z, obs)
             if self.policy_only:
-                mean = self._prior_sequences(z, 1)[:, :, 0]
+                mean = self._prior_sequences(z, cond, 1)[:, :, 0]
             else:
-                mean = self._mppi(z, self._warm_start(prev_mean, is_init, z))
+                mean = self._mppi(z, cond, self._warm_start(prev_mean, is_init, z))
         mean = self._clamp(mean.float())  # a weighted mean can round past a bound
         action = mean[0]
         if self.exploration_std > 0:
@@ -330,14 +344,14 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
                 mean.masked_fill_(is_init.view(1, -1, 1), 0.0)
         return mean
 
-    def _mppi(self, z: Tensor, mean: Tensor) -> Tensor:
+    def _mppi(self, z: Tensor, cond: Tensor | None, mean: Tensor) -> Tensor:
         horizon, batch, adim = self.horizon, z.shape[0], self.action_dim
         n, n_prior, k = self.num_samples, self.num_prior_samples, self.num_elites
         actions, noise = self._candidate_buffers(batch, z.device)
         scores = z.new_empty(batch, n, dtype=torch.float32)  # Eq. (6) without a "q" terminal
         z_end = z.new_empty(batch, n, z.shape[-1])  # z_H per candidate, for a "q" terminal
         if n_prior:
-            actions[:, :, :n_prior] = self._prior_sequences(z, n_prior)
+            actions[:, :, :n_prior] = self._prior_sequences(z, cond, n_prior)
         warm_start, std = mean, torch.full_like(mean, self.max_std)
         failed = torch.zeros(batch, dtype=torch.bool, device=z.device)
         for i in range(self.iterations):
@@ -388,7 +402,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         # Eq. (1): Q(z_H, pi(z_H)) with the prior sampled at every candidate's terminal latent
         # (outside the compiled rollout: the prior draws random numbers).
         z = z.reshape(-1, z.shape[-1])  # the chunk-policy protocol takes [rows, D]
-        action = self._clamp(self._sample_chunks(z, 1)[:, 0, 0])
+        action = self._clamp(self._sample_chunks(self._prior_cond(z), 1)[:, 0, 0])
         q = self.critic.q(z, action).view(ret.shape).float()
         return ret + self.gamma**self.horizon * q
 
@@ -415,19 +429,24 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             return self._next_and_reward(z, a)
         return self.world_model.next(z, a), self.world_model.reward(z, a)
 
-    def _prior_sequences(self, z: Tensor, n: int) -> Tensor:
-        """``n`` prior sequences of length H per state, time-major ``[H, B, n, A]``.
+    def _prior_cond(self, z: Tensor, obs: Tensor | None = None) -> Tensor:
+        """The prior's condition at latents ``z`` (``obs``: only at the real state)."""
+        return z if self.prior_condition is None else self.prior_condition(z, obs)
+
+    def _prior_sequences(self, z: Tensor, cond: Tensor, n: int) -> Tensor:
+        """``n`` prior sequences of length H per state, time-major ``[H, B, n, A]``, the first
+        chunk sampled at the root condition ``cond``.
 
         A chunk shorter than H is continued from the latent reached after executing it.
         """
         batch, adim = z.shape[0], self.action_dim
-        chunk = self._clamp(self._sample_chunks(z, n).float())  # [B, n, H_pi, A]
+        chunk = self._clamp(self._sample_chunks(cond, n).float())  # [B, n, H_pi, A]
         pieces, length = [chunk], chunk.shape[2]
         z = z.repeat_interleave(n, dim=0)
         while length < self.horizon:
             for a in pieces[-1].reshape(batch * n, -1, adim).unbind(1):
                 z = self.world_model.next(z, a)
-            chunk = self._clamp(self._sample_chunks(z, 1)[:, 0].float())
+            chunk = self._clamp(self._sample_chunks(self._prior_cond(z), 1)[:, 0].float())
             pieces.append(chunk.view(batch, n, -1, adim))
             length += chunk.shape[1]
         return torch.cat(pieces, dim=2)[:, :, : self.horizon].permute(2, 0, 1, 3)

@@ -17,11 +17,14 @@ from torchrl.data import Bounded
 
 from torchrl_modip.envs import task_info
 from torchrl_modip.modules import (
+    POLICY_COND_KEY,
     Critic,
     LatentWorldModel,
+    PolicyCondition,
     get_chunk_policy,
     make_diffusion_actor,
     make_gaussian_actor,
+    make_policy_condition,
 )
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 from torchrl_modip.runtime import resolve_precision
@@ -32,8 +35,9 @@ from torchrl_modip.training.config import PlannerConfig, TrainConfig
 class MODIPAgent(nn.Module):
     """World model, critic, actor and (after pretraining) the frozen BC policy.
 
-    The actor reads ``"latent"``: in MODIP the policy is conditioned on ``z = h(s)`` (Eq. (4)),
-    so an acting policy is always ``encoder -> actor`` (:meth:`policy`).
+    The actor reads ``"policy_cond"``, built by :attr:`condition` from ``z = h(s)`` (Eq. (4)),
+    and with ``policy.condition=latent+observation`` from ``s`` too; an acting policy is always
+    ``encoder -> condition -> actor`` (:meth:`policy`).
 
     The BC policy is frozen *whole* (:meth:`freeze_bc`): a copy of the actor and a copy of the
     encoder taken at the same moment. The online encoder keeps training, and the cloned DP has
@@ -57,13 +61,15 @@ class MODIPAgent(nn.Module):
             simnorm_dim=m.simnorm_dim,
         )
         self.critic = Critic(m.latent_dim, action_dim, mlp_dim=m.mlp_dim)
+        self.condition = PolicyCondition(p.condition)
+        cond_dim = self.condition.dim(m.latent_dim, obs_dim)
         if p.kind == "diffusion":
             self.actor = make_diffusion_actor(
-                m.latent_dim,
+                cond_dim,
                 action_dim,
                 chunk=p.chunk,
                 denoising_steps=p.denoising_steps,
-                in_key="latent",
+                in_key=POLICY_COND_KEY,
                 hidden=p.hidden,
                 blocks=p.blocks,
                 dropout=p.dropout,
@@ -71,7 +77,7 @@ class MODIPAgent(nn.Module):
             )
         else:
             self.actor = make_gaussian_actor(
-                m.latent_dim, action_dim, chunk=p.chunk, in_key="latent", mlp_dim=p.mlp_dim
+                cond_dim, action_dim, chunk=p.chunk, in_key=POLICY_COND_KEY, mlp_dim=p.mlp_dim
             )
         self.bc_actor: nn.Module | None = None
         self.bc_encoder: nn.Module | None = None
@@ -82,24 +88,26 @@ class MODIPAgent(nn.Module):
         self.bc_actor = copy.deepcopy(self.actor).requires_grad_(False).eval()
         self.bc_encoder = copy.deepcopy(self.world_model.encoder).requires_grad_(False).eval()
 
-    def bc_encode(self) -> TensorDictModule:
-        """``observation -> "bc_latent"``: the frozen BC encoder (the regulariser's condition)."""
-        return TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["bc_latent"])
+    def bc_condition(self, observation: torch.Tensor) -> torch.Tensor:
+        """The frozen BC policy's condition, from its own frozen encoder's ``h_BC(s)``."""
+        return self.condition(self._frozen("bc_encoder")(observation), observation)
 
     @torch.no_grad()
     def bc_targets(self, observation: torch.Tensor) -> torch.Tensor:
         """One chunk ``[..., H_pi, A]`` per observation from the frozen BC policy through its
         frozen encoder: Eq. (5)'s ``a_reg``, drawn ahead of the updates that use it."""
-        latent = self._frozen("bc_encoder")(observation)
-        return get_chunk_policy(self._frozen("bc_actor")).sample_chunks(latent, 1)[..., 0, :, :]
+        cond = self.bc_condition(observation)
+        return get_chunk_policy(self._frozen("bc_actor")).sample_chunks(cond, 1)[..., 0, :, :]
 
     def policy(self, bc: bool = False) -> TensorDictModuleBase:
-        """``observation -> latent -> action``: the actor alone (evaluation mode ``policy``),
-        or with ``bc=True`` the frozen BC actor through its own frozen encoder."""
+        """``observation -> latent -> policy_cond -> action``: the actor alone (evaluation
+        mode ``policy``), or with ``bc=True`` the frozen BC actor through its own frozen
+        encoder."""
+        condition = make_policy_condition(self.condition.mode)
         if bc:
             encoder = TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["latent"])
-            return TensorDictSequential(encoder, self._frozen("bc_actor"))
-        return TensorDictSequential(self.world_model, self.actor)
+            return TensorDictSequential(encoder, condition, self._frozen("bc_actor"))
+        return TensorDictSequential(self.world_model, condition, self.actor)
 
     def train(self, mode: bool = True) -> MODIPAgent:
         """Like ``nn.Module.train``, but the frozen BC policy stays in eval mode."""
@@ -133,6 +141,7 @@ class MODIPAgent(nn.Module):
             self.critic,
             spec,
             prior=self.actor,
+            prior_condition=self.condition,
             gamma=self.gamma,
             amp_dtype=amp_dtype,
             compile=compile,

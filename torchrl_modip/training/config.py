@@ -118,9 +118,12 @@ class ModelConfig:
 @dataclass(frozen=True)
 class PolicyConfig:
     """The actor (``MODIPAgent.actor``): ``kind`` says which chunk policy it holds, the
-    diffusion policy or a tanh-Gaussian MLP (the Table 2 ``prior_mlp`` ablation)."""
+    diffusion policy or a tanh-Gaussian MLP (the Table 2 ``prior_mlp`` ablation); ``condition``
+    what it reads (``modules.PolicyCondition``: the paper's latent, or the latent beside the
+    observation)."""
 
     kind: Literal["diffusion", "gaussian"] = "diffusion"
+    condition: Literal["latent", "latent+observation"] = "latent"  # [paper] Eq. (4)
     chunk: int = _default(DiffusionChunkPolicy, "chunk")  # [D] action chunk size
     denoising_steps: int = _default(DiffusionChunkPolicy, "denoising_steps")  # [IDQL] K
     hidden: int = _default(DiffusionChunkPolicy, "hidden")  # [IDQL] LN-ResNet width
@@ -500,6 +503,24 @@ def _check_ranges(cfg: TrainConfig) -> None:
         )
     if p.min_std > p.max_std:
         raise ConfigError(f"planner.min_std: must be <= planner.max_std, got {p.min_std}")
+    if cfg.policy.condition != "latent":  # the observation exists only at real states
+        imagined = [
+            name
+            for name, on in (
+                (
+                    f"planner.horizon={p.horizon} > policy.chunk={cfg.policy.chunk}",
+                    p.horizon > cfg.policy.chunk,
+                ),
+                ("planner.terminal=q", p.terminal == "q"),
+                ("loss.policy_coupled_targets=true", cfg.loss.policy_coupled_targets),
+            )
+            if on
+        ]
+        if imagined:
+            raise ConfigError(
+                f"policy.condition={cfg.policy.condition}: {imagined[0]} samples the policy at "
+                "imagined latents, where there is no observation; use policy.condition=latent"
+            )
     if cfg.online.total_steps % cfg.online.frames_per_batch:
         raise ConfigError(
             f"online.total_steps: must be a multiple of online.frames_per_batch "

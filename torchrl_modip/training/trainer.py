@@ -58,6 +58,7 @@ from torchrl.envs import EnvBase, RewardSum, Transform
 from tqdm import tqdm
 
 from torchrl_modip.data import check_dataset_matches_env
+from torchrl_modip.modules import POLICY_COND_KEY
 from torchrl_modip.objectives import DiffusionBCLoss
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training.checkpoint import (
@@ -89,6 +90,7 @@ from torchrl_modip.training.timing import Timer, due
 STAGES = ("model", "bc", "bc_eval", "online", "done")
 # Eq. (5)'s a_reg stored with each step (online.reg_targets=stored); DiffusionBCLoss's reg_chunk
 REG_TARGET_KEY = DiffusionBCLoss.default_keys.reg_chunk
+_BC_COND_KEY = "bc_" + POLICY_COND_KEY  # the frozen BC policy's condition in an update
 
 
 @dataclass
@@ -228,7 +230,7 @@ class MODIPTrainer:
         )
         if cfg.progress:
             print(f"updates: {update_note.split(', ')[0]}; planner: {planner_note}")
-        self.bc_loss = DiffusionBCLoss(self.agent.actor)  # Eq. (4), offline stage
+        self.bc_loss = self._policy_loss()  # Eq. (4), offline stage
         self.distill_loss: DiffusionBCLoss | None = None  # Eq. (5), built once BC is frozen
         s = cfg.schedule
         self.reg_schedule = LinearSchedule(s.lambda0, s.lambda_final, s.lambda_steps)
@@ -517,18 +519,19 @@ class MODIPTrainer:
         return metrics
 
     def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
-        """One chunk-policy step on the first step of each slice, conditioned on ``h(s)``; the
-        frozen BC policy of the regulariser reads its own frozen encoder's ``h_BC(s)``, or its
-        targets come stored with the steps."""
+        """One chunk-policy step on the first step of each slice, conditioned on ``h(s)`` (and
+        ``s``, per ``policy.condition``); the frozen BC policy of the regulariser reads its own
+        frozen encoder's ``h_BC(s)``, or its targets come stored with the steps."""
         first = batch[:, 0]
         obs = first.get("observation")
         td = TensorDict({"action_chunk": first.get("action_chunk")}, batch_size=first.batch_size)
         with torch.no_grad(), self._autocast():
-            td.set("latent", self.agent.world_model.encode(obs))
+            latent = self.agent.world_model.encode(obs)
+            td.set(POLICY_COND_KEY, self.agent.condition(latent, obs))
             if REG_TARGET_KEY in first.keys():  # online.reg_targets=stored
                 td.set(REG_TARGET_KEY, first.get(REG_TARGET_KEY))
             elif loss_module.reg_policy is not None:
-                td.set("bc_latent", self.agent.bc_encoder(obs))
+                td.set(_BC_COND_KEY, self.agent.bc_condition(obs))
         with self._autocast():
             out = loss_module(td)
             loss = sum(value for key, value in out.items() if key.startswith("loss_"))
@@ -567,11 +570,15 @@ class MODIPTrainer:
 
     def _build_distill_loss(self) -> None:
         if self.distill_loss is None:
-            self.distill_loss = DiffusionBCLoss(
-                self.agent.actor,
-                reg_actor=self.agent.bc_actor,
-                reg_coef=self.reg_schedule(self.state.updates),
+            self.distill_loss = self._policy_loss(
+                reg_actor=self.agent.bc_actor, reg_coef=self.reg_schedule(self.state.updates)
             )
+
+    def _policy_loss(self, **kwargs) -> DiffusionBCLoss:
+        """Eq. (4) (Eq. (5) with ``reg_actor``) on the conditions :meth:`_policy_update` sets."""
+        loss = DiffusionBCLoss(self.agent.actor, **kwargs)
+        loss.set_keys(cond=POLICY_COND_KEY, reg_cond=_BC_COND_KEY)
+        return loss
 
     def _autocast(self):
         """bfloat16 autocast of the update's forwards where ``optim.precision`` resolves to it."""
