@@ -3,6 +3,7 @@ behaviour, rlpd, scripted_lift): the parser and the value types they share."""
 
 from __future__ import annotations
 
+import json
 import sys
 from collections.abc import Callable, Mapping, Sequence
 
@@ -61,12 +62,12 @@ def run_main(
     usage: str,
     doc: str,
     parse: Callable[[Sequence[str]], dict],
-    run: Callable[[dict], str],
+    run: Callable[[dict], str | dict],
     errors: tuple[type[Exception], ...] = (ValueError, FileNotFoundError),
 ) -> int:
     """A ``key=value`` entry point: ``--help`` prints ``usage`` and ``doc``; otherwise
-    ``run(parse(argv))`` and its message on one line (exit 0), or one ``<prog>: error: ...``
-    line (exit 2) for ``errors``."""
+    ``run(parse(argv))`` and its message on one line, or a summary ``dict`` as one JSON line
+    for scripts to read (exit 0), or one ``<prog>: error: ...`` line (exit 2) for ``errors``."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(arg in ("-h", "--help", "help") for arg in argv):
         print(f"{usage}\n\n{doc}")
@@ -76,5 +77,5 @@ def run_main(
     except errors as err:
         print(f"{prog}: error: {err} (see --help)", file=sys.stderr)
         return 2
-    print(f"{prog}: {message}")
+    print(json.dumps(message) if isinstance(message, dict) else f"{prog}: {message}")
     return 0

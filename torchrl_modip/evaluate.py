@@ -11,11 +11,10 @@ return (dense tasks) or success rate (sparse tasks) and the per-episode values.
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Callable, Sequence
 
-from torchrl_modip.cli import parse_key_values, positive_int
+from torchrl_modip.cli import parse_key_values, positive_int, run_main
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 
@@ -77,19 +76,13 @@ def run(
     return {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode, **result.summary()}
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(arg in ("-h", "--help", "help") for arg in argv):
-        print(USAGE)
-        return 0
+def _run(kwargs: dict) -> dict:
     keep_freed_memory()  # the planner's buffers are not page-faulted on every plan
-    try:
-        summary = run(**parse_args(argv))
-    except (ValueError, FileNotFoundError) as err:
-        print(f"evaluate: error: {err}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
-    return 0
+    return run(**kwargs)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main("evaluate", argv, usage=USAGE, doc=__doc__, parse=parse_args, run=_run)
 
 
 if __name__ == "__main__":

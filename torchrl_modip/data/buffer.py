@@ -368,15 +368,11 @@ class OfflineOnlineBuffer:
         """
         if key in self._step_keys:
             raise ValueError(f"The buffer's steps already hold {key!r}.")
-        for name, stored in (
-            ("online part", None if self._online is None else self._online.storage[:1]),
-            ("held-back online steps", self._pending),
-        ):
-            if stored is not None and key not in stored.keys(True):
-                raise ValueError(
-                    f"The buffer's {name} was written without {key!r}, so it cannot be added "
-                    "now; keep the setting that decides it unchanged when a run resumes."
-                )
+        if self.online_holds(key) is False:
+            raise ValueError(
+                f"The buffer's online steps were written without {key!r}, so it cannot be "
+                "added now; keep the setting that decides it unchanged when a run resumes."
+            )
         n = len(self._offline)
         steps = self._offline.storage[:n].clone()
         steps.set(key, torch.cat([fn(steps[i : i + chunk_size]) for i in range(0, n, chunk_size)]))
@@ -385,6 +381,13 @@ class OfflineOnlineBuffer:
         # a new scratch folder: the old memory-mapped files stay in use until this returns
         self._offline = self._make_buffer(n, ndim=1, name=f"offline{len(self._step_keys)}")
         self._offline.extend(steps)
+
+    def online_holds(self, key: NestedKey) -> bool | None:
+        """Whether the online steps written so far (stored or held back) hold ``key``;
+        ``None`` before the first one."""
+        written = [] if self._online is None else [self._online.storage[:1]]
+        written += [] if self._pending is None else [self._pending]
+        return all(key in steps.keys(True) for steps in written) if written else None
 
     @property
     def step_keys(self) -> tuple[NestedKey, ...]:

@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from torchrl_modip.cli import boolean, parse_key_values, positive_int
+from torchrl_modip.cli import boolean, parse_key_values, positive_int, run_main
 from torchrl_modip.envs import make_gym_env, obs_layout
 
 USAGE = (
@@ -282,17 +282,15 @@ _ARGS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(arg in ("-h", "--help", "help") for arg in argv):
-        print(USAGE)
-        return 0
-    try:
-        summary = record(**parse_key_values(argv, _ARGS, ("out", "demos")))
-    except (ValueError, RuntimeError, OSError) as err:
-        print(f"scripted_lift: error: {err}", file=sys.stderr)
-        return 2
-    print(json.dumps(summary))
-    return 0
+    return run_main(
+        "scripted_lift",
+        argv,
+        usage=USAGE,
+        doc=__doc__,
+        parse=lambda args: parse_key_values(args, _ARGS, ("out", "demos")),
+        run=lambda kwargs: record(**kwargs),
+        errors=(ValueError, RuntimeError, OSError),
+    )
 
 
 if __name__ == "__main__":

@@ -446,9 +446,8 @@ class MODIPTrainer:
     def _prepare_reg_targets(self) -> None:
         """``online.reg_targets=stored``: Eq. (5)'s ``a_reg`` for every offline step, drawn once
         from the frozen BC policy (again after a resume: the offline part is rebuilt)."""
-        online = self.buffer.online_buffer
         if self.cfg.online.reg_targets == "fresh":
-            if online is not None and REG_TARGET_KEY in online.storage[:1].keys(True):
+            if self.buffer.online_holds(REG_TARGET_KEY):
                 raise ConfigError(
                     "online.reg_targets=fresh, but this run stored its online steps with their "
                     "regulariser targets; resume it with online.reg_targets=stored"
