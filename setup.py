@@ -27,6 +27,7 @@ setup(
         "h5py>=3.8",
         "tqdm>=4.60",
         "matplotlib>=3.7",
+        "PyYAML>=6.0",
     ],
     entry_points={"console_scripts": ["torchrl-modip-train = torchrl_modip.train:main"]},
     extras_require={

@@ -4,6 +4,8 @@ custom-loop example."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import runpy
 import signal
@@ -12,12 +14,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from test_training import TINY_SIZES
 
+from torchrl_modip import diagnose, train
 from torchrl_modip import evaluate as evaluate_cli
-from torchrl_modip import train
 from torchrl_modip.collect import collect
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -155,6 +158,39 @@ def test_evaluate_cli(minari_root, tmp_path, capsys):
     assert evaluate_cli.main([f"checkpoint={tmp_path / 'nope.pt'}"]) == 2
     assert evaluate_cli.main([f"checkpoint={ckpt}", "mode=x"]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 2
+
+
+def test_evaluate_replaces_planner_settings_and_diagnose_reads_the_critic(
+    minari_root, tmp_path, capsys
+):
+    """``evaluate planner.<setting>=...`` acts with the replaced setting (a bad one is one error
+    line); ``diagnose`` compares the critic with the dataset's discounted returns."""
+    run_dir = tmp_path / "run"
+    args = [*TINY, *data_args(minari_root), f"run_dir={run_dir}", "online.total_steps=0"]
+    assert train.main(args) == 0
+    capsys.readouterr()
+    ckpt = f"checkpoint={run_dir / 'checkpoints' / 'last.pt'}"
+    prior_only = ["planner.num_prior_samples=16", "planner.terminal=none"]
+    assert evaluate_cli.main([ckpt, "episodes=1", *prior_only]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["planner"] == {"planner.num_prior_samples": 16, "planner.terminal": "none"}
+    assert evaluate_cli.main([ckpt, "planner.terminal=bogus"]) == 2
+    assert capsys.readouterr().err.strip().startswith("evaluate: error: planner.terminal")
+
+    assert diagnose.main([ckpt, "states=50"]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["states"] == 50
+    for head in ("value", "q"):
+        assert -1.0 <= report[head]["spearman"] <= 1.0 and math.isfinite(report[head]["mean"])
+
+
+def test_discounted_returns_leave_out_truncated_tails():
+    reward = np.ones(5)
+    done = np.array([0, 0, 1, 0, 0], dtype=bool)  # a terminated episode, then a cut-off one
+    terminated = np.array([0, 0, 1, 0, 0], dtype=bool)
+    returns, complete = diagnose.discounted_returns(reward, done, terminated, gamma=0.5)
+    np.testing.assert_allclose(returns, [1.75, 1.5, 1.0, 1.5, 1.0])
+    assert complete.tolist() == [True, True, True, False, False]
 
 
 def test_custom_loop_example():

@@ -189,7 +189,8 @@ def test_config_of_an_earlier_version_still_loads():
     """Checkpoints keep ``cfg.to_dict()``: a config saved with ``task.sparse`` (now a fact of the
     task) loads when it agrees with the task and is refused by name when it does not; the old
     ``policy.prior: diffusion|mlp`` is read as ``policy.kind: diffusion|gaussian``; the old
-    top-level ``log_every``/``checkpoint_every`` as both sections' keys."""
+    top-level ``log_every``/``checkpoint_every`` as both sections' keys; a checkpoint without
+    ``policy.condition`` keeps the latent its actor was built for."""
     old = TrainConfig().to_dict()
     old["policy"]["prior"] = old["policy"].pop("kind")
     assert TrainConfig.from_dict(old) == TrainConfig()
@@ -208,6 +209,10 @@ def test_config_of_an_earlier_version_still_loads():
     cfg = TrainConfig.from_dict({**old, "log_every": 7, "checkpoint_every": 70})
     assert (cfg.offline.log_every, cfg.online.log_every) == (7, 7)
     assert (cfg.offline.checkpoint_every, cfg.online.checkpoint_every) == (70, 70)
+    old = TrainConfig().to_dict()  # before policy.condition: the DP read the latent alone
+    del old["policy"]["condition"]
+    assert TrainConfig.from_checkpoint(old).policy.condition == "latent"
+    assert TrainConfig.from_dict(old).policy.condition == "latent+observation"
 
 
 # ---------------------------------------------------------------------------- schedules

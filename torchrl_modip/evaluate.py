@@ -1,18 +1,23 @@
 """Evaluate a saved MODIP agent.
 
     python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] [mode=planner|policy|bc]
-        [seed=0] [device=cpu] [max_steps=<task's>]
+        [seed=0] [device=cpu] [max_steps=<task's>] [planner.<setting>=<value> ...]
 
 ``mode=planner`` (default) acts with the DP-guided planner, ``policy`` with the fine-tuned
 diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all deterministic, on the
-checkpoint's task (its env settings from the saved config). Prints one JSON line: the mean
-return (dense tasks) or success rate (sparse tasks) and the per-episode values.
+checkpoint's task (its env settings from the saved config). ``planner.<setting>=<value>``
+replaces one of the saved planner settings (``PlannerConfig``), e.g.
+``planner.num_prior_samples=128 planner.terminal=none`` to see how the planner ranks its prior's
+candidates alone. Prints one JSON line: the mean return (dense tasks) or success rate (sparse
+tasks), the per-episode values and the planner settings replaced.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+
+import yaml
 
 from torchrl_modip.cli import parse_key_values, positive_int, run_main
 from torchrl_modip.runtime import keep_freed_memory
@@ -42,8 +47,15 @@ _ARGS: dict[str, Callable[[str], object]] = {
 
 
 def parse_args(argv: Sequence[str]) -> dict[str, object]:
-    """``key=value`` arguments -> keyword arguments; ValueError names the bad one."""
-    return parse_key_values(argv, _ARGS, ("checkpoint",))
+    """``key=value`` arguments -> keyword arguments; ValueError names the bad one. Values of
+    ``planner.*`` are read as YAML (``128``, ``none``, ``true``) and checked by the config."""
+    planner = [arg.partition("=") for arg in argv if arg.startswith("planner.")]
+    kwargs = parse_key_values(
+        [arg for arg in argv if not arg.startswith("planner.")], _ARGS, ("checkpoint",)
+    )
+    if planner:
+        kwargs["planner"] = {key: yaml.safe_load(value) for key, _, value in planner}
+    return kwargs
 
 
 def run(
@@ -54,9 +66,12 @@ def run(
     seed: int = 0,
     device: str = "cpu",
     max_steps: int | None = None,
+    planner: Mapping[str, object] | None = None,
 ) -> dict:
-    """Evaluate the agent of ``checkpoint``; returns the JSON-ready summary."""
+    """Evaluate the agent of ``checkpoint``, with the saved planner settings that ``planner``
+    names replaced (``{"planner.terminal": "none"}``); returns the JSON-ready summary."""
     agent, cfg = load_agent(checkpoint, device)
+    cfg = cfg.replace(**(planner or {}))  # a ConfigError names a bad setting or value
     if mode == "planner":
         policy = agent.planner(cfg.planner, exploration_std=0.0)
     else:
@@ -73,7 +88,8 @@ def run(
         progress=True,
         desc=f"eval {mode}",
     )
-    return {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode, **result.summary()}
+    summary = {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode}
+    return {**summary, "planner": dict(planner or {}), **result.summary()}
 
 
 def _run(kwargs: dict) -> dict:

@@ -163,7 +163,7 @@ def resume_config(data: dict, overrides: Sequence[str]) -> TrainConfig:
     ckpt, note = load_checkpoint_or_previous(run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT)
     if note:
         print(f"resume: {note}", file=sys.stderr)
-    saved = TrainConfig.from_dict(ckpt["config"])
+    saved = TrainConfig.from_checkpoint(ckpt["config"])
     old = saved.to_dict()  # typed and complete: a key added since the run has its default
     changes, refused = {}, []
     for key in override_keys(overrides):

@@ -3,3 +3,5 @@
 ablation: policy_coupled_targets
 loss:
   policy_coupled_targets: true
+policy:
+  condition: latent  # sampled at the loss's target latents

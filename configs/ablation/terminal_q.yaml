@@ -4,3 +4,5 @@
 ablation: terminal_q
 planner:
   terminal: q
+policy:
+  condition: latent  # sampled at imagined latents: there is no observation

@@ -182,7 +182,7 @@ def load_agent(
     ckpt = load_checkpoint(path, map_location=device)
     if "agent" not in ckpt or "config" not in ckpt:
         raise ValueError(f"{path}: not a MODIP training checkpoint (no 'agent'/'config' entry)")
-    cfg = TrainConfig.from_dict(ckpt["config"])
+    cfg = TrainConfig.from_checkpoint(ckpt["config"])
     agent = MODIPAgent(cfg, ckpt["obs_dim"], ckpt["action_dim"])
     agent.load_agent_state(ckpt["agent"])
     return agent.to(device).eval(), cfg

@@ -123,7 +123,8 @@ class PolicyConfig:
     observation)."""
 
     kind: Literal["diffusion", "gaussian"] = "diffusion"
-    condition: Literal["latent", "latent+observation"] = "latent"  # [paper] Eq. (4)
+    # The paper's Eq. (4) reads the latent alone ("latent"): modules.PolicyCondition says why not
+    condition: Literal["latent", "latent+observation"] = "latent+observation"  # [ours]
     chunk: int = _default(DiffusionChunkPolicy, "chunk")  # [D] action chunk size
     denoising_steps: int = _default(DiffusionChunkPolicy, "denoising_steps")  # [IDQL] K
     hidden: int = _default(DiffusionChunkPolicy, "hidden")  # [IDQL] LN-ResNet width
@@ -304,6 +305,16 @@ class TrainConfig:
         cfg = _build(cls, _upgrade(data), "")
         _check_ranges(cfg)
         return cfg
+
+    @classmethod
+    def from_checkpoint(cls, data: dict[str, Any]) -> TrainConfig:
+        """The config a checkpoint saved (``to_dict()``). A setting added since it was written
+        takes the value its run had, not today's default: ``policy.condition`` is ``latent``
+        (the actor's input size depends on it)."""
+        policy = data.get("policy", {})
+        if "condition" not in policy:
+            data = {**data, "policy": {**policy, "condition": "latent"}}
+        return cls.from_dict(data)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain nested dict (tuples as lists): for checkpoints, results and loggers."""
