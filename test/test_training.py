@@ -642,7 +642,8 @@ def test_every_planner_setting_reaches_the_planner_by_name():
     }
     assert set(changed) == set(defaults.planner_kwargs())
     assert all(getattr(defaults, key) != value for key, value in changed.items())
-    cfg = TrainConfig().replace(**{f"planner.{k}": v for k, v in changed.items()})
+    settings = {f"planner.{k}": v for k, v in changed.items()}
+    cfg = TrainConfig().replace(**settings, **{"policy.condition": "latent"})  # terminal q
     planner = MODIPAgent(cfg, obs_dim=11, action_dim=3).planner(cfg.planner)
     assert {key: getattr(planner, key) for key in changed} == changed
 
