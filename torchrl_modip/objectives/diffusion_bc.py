@@ -41,8 +41,8 @@ class DiffusionBCLoss(LossModule):
       ``"policy_cond"``, built from ``z = h(s)`` of the online encoder (``PolicyCondition``).
       Detached: this loss never trains the encoder.
     * ``reg_cond`` (default ``"bc_latent"``; read only with a ``reg_actor``): the frozen BC
-      policy's condition, built from ``z_BC = h_BC(s)`` of the encoder frozen with it. The BC policy is
-      frozen whole, so its targets ``a_reg`` do not drift as the online encoder trains.
+      policy's condition, built from ``z_BC = h_BC(s)`` of the encoder frozen with it. The BC
+      policy is frozen whole, so its targets ``a_reg`` do not drift as the online encoder trains.
     * ``reg_chunk`` (default ``"bc_action_chunk"``; optional): ``a_reg`` drawn beforehand. When
       the input holds it, it is used as is and the BC policy is not sampled (``reg_cond`` is
       then not read): the frozen policy's samples for a stored state never change in
