@@ -69,7 +69,8 @@ def run(
     planner: Mapping[str, object] | None = None,
 ) -> dict:
     """Evaluate the agent of ``checkpoint``, with the saved planner settings that ``planner``
-    names replaced (``{"planner.terminal": "none"}``); returns the JSON-ready summary."""
+    names replaced (``{"planner.terminal": "none"}``); returns the JSON-ready summary, with
+    those settings as the planner was built with them."""
     agent, cfg = load_agent(checkpoint, device)
     cfg = cfg.replace(**(planner or {}))  # a ConfigError names a bad setting or value
     if mode == "planner":
@@ -89,7 +90,8 @@ def run(
         desc=f"eval {mode}",
     )
     summary = {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode}
-    return {**summary, "planner": dict(planner or {}), **result.summary()}
+    replaced = {key: getattr(cfg.planner, key.split(".", 1)[1]) for key in planner or {}}
+    return {**summary, "planner": replaced, **result.summary()}
 
 
 def _run(kwargs: dict) -> dict:

@@ -515,18 +515,14 @@ def _check_ranges(cfg: TrainConfig) -> None:
     if p.min_std > p.max_std:
         raise ConfigError(f"planner.min_std: must be <= planner.max_std, got {p.min_std}")
     if cfg.policy.condition != "latent":  # the observation exists only at real states
-        imagined = [
-            name
-            for name, on in (
-                (
-                    f"planner.horizon={p.horizon} > policy.chunk={cfg.policy.chunk}",
-                    p.horizon > cfg.policy.chunk,
-                ),
-                ("planner.terminal=q", p.terminal == "q"),
-                ("loss.policy_coupled_targets=true", cfg.loss.policy_coupled_targets),
-            )
-            if on
-        ]
+        samples_imagined = {
+            f"planner.horizon={p.horizon} > policy.chunk={cfg.policy.chunk}": (
+                p.horizon > cfg.policy.chunk
+            ),
+            "planner.terminal=q": p.terminal == "q",
+            "loss.policy_coupled_targets=true": cfg.loss.policy_coupled_targets,
+        }
+        imagined = [name for name, on in samples_imagined.items() if on]
         if imagined:
             raise ConfigError(
                 f"policy.condition={cfg.policy.condition}: {imagined[0]} samples the policy at "
