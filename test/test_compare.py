@@ -173,3 +173,19 @@ def test_grid_rejects_unknown_keys_and_methods(capsys):
     assert compare.main(["methods=[modip,sac]"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and "nope" in err[0] and "sac" in err[1]
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "grids").glob("*.yaml")))
+def test_shipped_grids_compose(path):
+    """Each grid file of the README parses, and the MODIP run it launches is a valid config
+    with the budget, evaluation and recipe the file names."""
+    from torchrl_modip.train import compose
+    from torchrl_modip.training.config import TrainConfig
+
+    grid = compare.parse_grid([f"grid={path}"])
+    argv = compare.command(grid, "prior_mlp", 1)[2:]
+    cfg = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
+    assert (cfg.task.name, cfg.task.dataset, cfg.seed) == (grid.task, grid.dataset, 1)
+    assert cfg.online.total_steps == grid.total_steps and cfg.eval.every == grid.eval_every
+    assert cfg.ablation == "prior_mlp" and cfg.recipe == "competent"
+    assert cfg.schedule.beta_steps == round(grid.total_steps * cfg.online.updates_per_step)

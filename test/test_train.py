@@ -60,6 +60,7 @@ def test_hydra_help_and_cfg_job(capsys):
     assert train.main(["--help"]) == 0
     out = capsys.readouterr().out
     assert "== Configuration groups ==" in out and "preset: paper, quick, smoke" in out
+    assert "recipe: competent, default" in out
     assert "task: can, halfcheetah, hopper, kitchen-complete" in out  # from envs.TASKS
     assert train.main(["--cfg", "job", "task=walker2d", "seed=3"]) == 0
     cfg = yaml.safe_load(capsys.readouterr().out)

@@ -172,6 +172,21 @@ def test_ablation_groups(ablation, check):
     assert check(cfg) and cfg.ablation == ablation
 
 
+def test_competent_recipe_plans_from_the_dp_and_ramps_over_the_run():
+    """recipe=competent: every candidate from the prior, whatever the budget; beta/lambda span
+    the run's online updates (total_steps x updates_per_step), the preset's sizes untouched."""
+    default = compose_cfg()
+    cfg = compose_cfg("recipe=competent", "online.total_steps=20000", "planner.num_samples=64")
+    assert cfg.recipe == "competent" and default.recipe == "default"
+    assert cfg.planner.num_prior_samples == cfg.planner.num_samples == 64
+    assert default.planner.num_prior_samples < default.planner.num_samples
+    s = cfg.schedule
+    assert (s.beta0, s.beta_final, s.beta_steps, s.lambda_steps) == (0.05, 0.5, 10_000, 10_000)
+    paper = compose_cfg("recipe=competent", "preset=paper")
+    assert paper.schedule.beta_steps == paper.online.total_steps  # 1 update per step
+    assert paper.model == compose_cfg("preset=paper").model
+
+
 @pytest.mark.parametrize("task", sorted(TASKS))
 def test_every_task_config_is_valid(task):
     """``task=<name>`` is the task's TaskConfig, its facts read from envs.TASKS."""

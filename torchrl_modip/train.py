@@ -74,7 +74,7 @@ SAFE_ON_RESUME = (
 )
 # Keys that say which run to continue, and the config key each config-group choice sets.
 RUN_SELECTORS = ("resume", "run_dir", "runs_root")
-GROUP_KEYS = {"task": "task.name", "preset": "preset", "ablation": "ablation"}
+GROUP_KEYS = {"task": "task.name", "preset": "preset", "recipe": "recipe", "ablation": "ablation"}
 USER_ERRORS = (ConfigError, DatasetError, FileNotFoundError, ValueError)
 
 

@@ -22,6 +22,7 @@ schedule:
   # The paper's beta/lambda ramps span 200k updates; this preset has 5k. They are compressed
   # to 2k updates, and the online share goes from 0.5 to 1: the data recorded locally when no
   # D4RL data is present comes from a random policy, which the DP should not stay anchored to.
+  # For competent data, recipe=competent keeps the paper's shape instead.
   beta0: 0.5
   beta_final: 1.0
   beta_steps: 2000

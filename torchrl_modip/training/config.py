@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from hydra.core.config_store import ConfigStore
+from omegaconf import OmegaConf
 
 from torchrl_modip.envs import TASKS, DatasetKind, TaskInfo
 from torchrl_modip.modules import DiffusionChunkPolicy, GaussianChunkPolicy, LatentWorldModel
@@ -287,6 +288,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"  # cpu | cuda | cuda:N | mps
     preset: str = "custom"  # set by the preset group (configs/preset)
+    recipe: str = "default"  # set by the recipe group (configs/recipe)
     ablation: str = "none"  # set by the ablation group (configs/ablation)
     logger: Literal["csv", "tensorboard", "mlflow", "wandb", "none"] = "csv"
     runs_root: str = "runs"  # runs go to <runs_root>/<task>-<preset>-<ablation>-s<seed>/<time>
@@ -540,6 +542,10 @@ def _check_ranges(cfg: TrainConfig) -> None:
         )
 
 
+def _online_updates(*, _root_: Any) -> int:
+    return round(_root_.online.total_steps * _root_.online.updates_per_step)
+
+
 def register_configs() -> None:
     """Register the schema with Hydra's ConfigStore: ``modip_defaults`` (every default of
     :class:`TrainConfig`) and the group ``task/`` (one entry per task of ``envs.TASKS``, its
@@ -552,6 +558,9 @@ def register_configs() -> None:
     """
     store = ConfigStore.instance()
     store.store(name="modip_defaults", node=TrainConfig().to_dict())
+    # ${online_updates:}: the run's online updates, for schedules that span the whole run
+    # (configs/recipe/competent.yaml), so they follow online.total_steps when it is overridden.
+    OmegaConf.register_new_resolver("online_updates", _online_updates, replace=True)
     for name in TASKS:
         store.store(group="task", name=name, node=_plain(dataclasses.asdict(TaskConfig(name))))
 

@@ -658,6 +658,7 @@ class MODIPTrainer:
             "dataset": cfg.task.dataset,
             "seed": cfg.seed,
             "preset": cfg.preset,
+            "recipe": cfg.recipe,
             "ablation": cfg.ablation,
             "metric": "success_rate" if cfg.task.sparse else "return",
             "bc": state.bc_eval,

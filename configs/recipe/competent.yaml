@@ -1,0 +1,17 @@
+# @package _global_
+# Fine-tuning a DP cloned from competent data (D4RL medium/expert, proficient demos); measured on
+# hopper-medium in the README ("The comparison grid"). Two changes to the preset's settings:
+recipe: competent
+planner:
+  # Every candidate comes from the DP. A world model and critic trained on one policy's data
+  # score actions it never took above its own: with Gaussian candidates the planner fell to
+  # 42 from a BC policy at 464; ranking the DP's samples alone scored 1,138.
+  num_prior_samples: ${planner.num_samples}
+schedule:
+  # The paper's shares (App. D): half of each batch stays offline. Both ramps span the whole
+  # online run (the paper's span 200k of its 10^6 updates), not the first 2k updates as the
+  # quick preset's do for random data, after which the DP trained on planner data alone.
+  beta0: 0.05
+  beta_final: 0.5
+  beta_steps: ${online_updates:}
+  lambda_steps: ${online_updates:}
