@@ -205,10 +205,12 @@ def finished_run(minari_root, tmp_path) -> list[str]:
 def test_resume_refuses_changes_to_the_run_by_name(finished_run, capsys):
     capsys.readouterr()
     args = [*finished_run, "resume=true", "online.total_steps=40"]
-    assert train.main([*args, "planner.num_samples=32", "seed=1", "ablation=prior_mlp"]) == 2
+    changes = ["planner.num_samples=32", "seed=1", "recipe=competent", "ablation=prior_mlp"]
+    assert train.main([*args, *changes]) == 2
     line = one_error_line(capsys)
     assert "resume=true cannot change planner.num_samples (16 -> 32), seed (0 -> 1), " in line
-    assert "ablation (none -> prior_mlp)" in line and "online.total_steps (" not in line
+    assert "recipe (default -> competent), ablation (none -> prior_mlp)" in line
+    assert "online.total_steps (" not in line
 
 
 def test_resume_applies_safe_overrides_to_the_saved_config(finished_run, tmp_path, seen):
