@@ -185,6 +185,7 @@ def test_competent_recipe_plans_from_the_dp_and_ramps_over_the_run():
     paper = compose_cfg("recipe=competent", "preset=paper")
     assert paper.schedule.beta_steps == paper.online.total_steps  # 1 update per step
     assert paper.model == compose_cfg("preset=paper").model
+    assert compose_cfg("recipe=competent", "online.total_steps=0").schedule.beta_steps == 1
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))

@@ -543,7 +543,8 @@ def _check_ranges(cfg: TrainConfig) -> None:
 
 
 def _online_updates(*, _root_: Any) -> int:
-    return round(_root_.online.total_steps * _root_.online.updates_per_step)
+    # at least 1: a schedule's span must be positive, also for a pretraining-only run
+    return max(1, round(_root_.online.total_steps * _root_.online.updates_per_step))
 
 
 def register_configs() -> None:
