@@ -17,6 +17,8 @@ from torch import nn
 
 from torchrl_modip.baselines import make_replay_buffer, rlpd
 from torchrl_modip.collect import collect
+from torchrl_modip.train import compose
+from torchrl_modip.training.config import TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
@@ -179,9 +181,6 @@ def test_grid_rejects_unknown_keys_and_methods(capsys):
 def test_shipped_grids_compose(path):
     """Each grid file of the README parses, and the MODIP run it launches is a valid config
     with the budget, evaluation and recipe the file names."""
-    from torchrl_modip.train import compose
-    from torchrl_modip.training.config import TrainConfig
-
     grid = compare.parse_grid([f"grid={path}"])
     argv = compare.command(grid, "prior_mlp", 1)[2:]
     cfg = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
