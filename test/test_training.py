@@ -42,7 +42,7 @@ from torchrl_modip.training import (
 )
 from torchrl_modip.training import checkpoint as checkpoint_mod
 from torchrl_modip.training import config as config_mod
-from torchrl_modip.training.agent import MODIPAgent
+from torchrl_modip.training.agent import MODIPAgent, load_agent
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import PlannerConfig, TaskConfig
 from torchrl_modip.training.trainer import _make_collect_env
@@ -367,6 +367,46 @@ def test_bc_policy_is_frozen_whole(minari_root, tmp_path):
     )
     assert replay["returns"] == results["bc"]["returns"]
     assert replay["lengths"] == results["bc"]["lengths"]
+
+
+def test_ema_of_the_dp_acts_and_survives_a_checkpoint(minari_root, tmp_path):
+    """policy.ema_decay > 0: the planner's prior and the policy alone are the EMA, which starts
+    at BC and takes one lerp per online update (buffers copied); a checkpoint restores it, and
+    without the option the trained actor acts."""
+    agent = MODIPTrainer(hopper_cfg(minari_root, tmp_path / "raw")).agent
+    assert agent.actor_ema is None and agent.acting_actor is agent.actor
+    assert "actor_ema" not in agent.agent_state()
+
+    trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path, "policy.ema_decay=0.9"))
+    agent, calls = trainer.agent, []
+    assert agent.acting_actor is agent.actor_ema
+    assert trainer.eval_planner.prior is get_chunk_policy(agent.actor_ema)
+    update_ema = agent.update_ema
+    agent.update_ema = lambda: (calls.append(1), update_ema())
+    results = trainer.train()
+    assert len(calls) == results["updates"] > 0
+    ema, actor, bc = (
+        torch.cat([p.detach().flatten() for p in m.parameters()])
+        for m in (agent.actor_ema, agent.actor, agent.bc_actor)
+    )
+    assert not torch.equal(ema, actor) and not torch.equal(ema, bc)
+    # one lerp, checked against its formula
+    before = ema.clone()
+    update_ema()
+    after = torch.cat([p.detach().flatten() for p in agent.actor_ema.parameters()])
+    torch.testing.assert_close(after, 0.9 * before + 0.1 * actor)
+    for ema_buffer, buffer in zip(agent.actor_ema.buffers(), agent.actor.buffers(), strict=True):
+        assert torch.equal(ema_buffer, buffer)
+
+    ckpt = trainer.run_dir / "checkpoints" / "last.pt"
+    loaded, _ = load_agent(ckpt)
+    torch.testing.assert_close(
+        torch.cat([p.flatten() for p in loaded.actor_ema.parameters()]), before
+    )
+    acting = load_policy(ckpt, mode="policy").module[-1]
+    torch.testing.assert_close(torch.cat([p.flatten() for p in acting.parameters()]), before)
+    with pytest.raises(ConfigError, match="policy.ema_decay"):
+        compose_cfg("policy.ema_decay=1.0")
 
 
 def test_sparse_task_kitchen(tmp_path):

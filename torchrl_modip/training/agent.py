@@ -43,6 +43,11 @@ class MODIPAgent(nn.Module):
     encoder taken at the same moment. The online encoder keeps training, and the cloned DP has
     only ever seen the latents of the encoder it was cloned on; conditioning it on the moving
     encoder would change the BC baseline and Eq. (5)'s regulariser targets as fine-tuning goes.
+
+    With ``policy.ema_decay > 0`` the DP that acts (the planner's prior and the policy alone)
+    is :attr:`acting_actor`, an EMA of the trained actor reset to it when BC is frozen, as
+    Diffusion Policy evaluates its EMA: one update's weights can act far worse than the average
+    around them (README, issue 10).
     """
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
@@ -79,14 +84,39 @@ class MODIPAgent(nn.Module):
             self.actor = make_gaussian_actor(
                 cond_dim, action_dim, chunk=p.chunk, in_key=POLICY_COND_KEY, mlp_dim=p.mlp_dim
             )
+        self.ema_decay = p.ema_decay
+        # Built now, not at freeze_bc: planners built before then hold it as their prior.
+        self.actor_ema = self._frozen_copy(self.actor) if p.ema_decay > 0 else None
         self.bc_actor: nn.Module | None = None
         self.bc_encoder: nn.Module | None = None
 
+    @property
+    def acting_actor(self) -> nn.Module:
+        """The DP that acts: the EMA of :attr:`actor` when ``policy.ema_decay > 0``."""
+        return self.actor if self.actor_ema is None else self.actor_ema
+
+    @torch.no_grad()
+    def update_ema(self) -> None:
+        """After a policy step: ``ema <- decay * ema + (1 - decay) * actor`` for the weights;
+        buffers (the condition's running statistics) are copied, as Diffusion Policy's EMA does
+        for batch norms. A no-op without an EMA."""
+        if self.actor_ema is not None:
+            ema, params = list(self.actor_ema.parameters()), list(self.actor.parameters())
+            torch._foreach_lerp_(ema, params, 1.0 - self.ema_decay)
+            for ema_buffer, buffer in zip(self.actor_ema.buffers(), self.actor.buffers()):
+                ema_buffer.copy_(buffer)
+
+    @staticmethod
+    def _frozen_copy(module: nn.Module) -> nn.Module:
+        return copy.deepcopy(module).requires_grad_(False).eval()
+
     def freeze_bc(self) -> None:
         """Freeze copies of the actor and the encoder as the BC policy (the baseline and the
-        Eq. (5) regulariser), both in eval mode with no gradient."""
-        self.bc_actor = copy.deepcopy(self.actor).requires_grad_(False).eval()
-        self.bc_encoder = copy.deepcopy(self.world_model.encoder).requires_grad_(False).eval()
+        Eq. (5) regulariser), both in eval mode with no gradient; the EMA restarts from BC."""
+        self.bc_actor = self._frozen_copy(self.actor)
+        self.bc_encoder = self._frozen_copy(self.world_model.encoder)
+        if self.actor_ema is not None:
+            self.actor_ema.load_state_dict(self.actor.state_dict())
 
     def bc_condition(self, observation: torch.Tensor) -> torch.Tensor:
         """The frozen BC policy's condition, from its own frozen encoder's ``h_BC(s)``."""
@@ -100,19 +130,19 @@ class MODIPAgent(nn.Module):
         return get_chunk_policy(self._frozen("bc_actor")).sample_chunks(cond, 1)[..., 0, :, :]
 
     def policy(self, bc: bool = False) -> TensorDictModuleBase:
-        """``observation -> latent -> policy_cond -> action``: the actor alone (evaluation
-        mode ``policy``), or with ``bc=True`` the frozen BC actor through its own frozen
-        encoder."""
+        """``observation -> latent -> policy_cond -> action``: the acting actor alone
+        (evaluation mode ``policy``), or with ``bc=True`` the frozen BC actor through its own
+        frozen encoder."""
         condition = make_policy_condition(self.condition.mode)
         if bc:
             encoder = TensorDictModule(self._frozen("bc_encoder"), ["observation"], ["latent"])
             return TensorDictSequential(encoder, condition, self._frozen("bc_actor"))
-        return TensorDictSequential(self.world_model, condition, self.actor)
+        return TensorDictSequential(self.world_model, condition, self.acting_actor)
 
     def train(self, mode: bool = True) -> MODIPAgent:
         """Like ``nn.Module.train``, but the frozen BC policy stays in eval mode."""
         super().train(mode)
-        for frozen in (self.bc_actor, self.bc_encoder):
+        for frozen in (self.actor_ema, self.bc_actor, self.bc_encoder):
             if frozen is not None:
                 frozen.eval()
         return self
@@ -140,7 +170,7 @@ class MODIPAgent(nn.Module):
             self.world_model,
             self.critic,
             spec,
-            prior=self.actor,
+            prior=self.acting_actor,
             prior_condition=self.condition,
             gamma=self.gamma,
             amp_dtype=amp_dtype,
@@ -155,6 +185,8 @@ class MODIPAgent(nn.Module):
             "critic": self.critic.state_dict(),
             "actor": self.actor.state_dict(),
         }
+        if self.actor_ema is not None:
+            state["actor_ema"] = self.actor_ema.state_dict()
         if self.bc_actor is not None:
             state["bc_actor"] = self.bc_actor.state_dict()
             state["bc_encoder"] = self.bc_encoder.state_dict()
@@ -173,6 +205,8 @@ class MODIPAgent(nn.Module):
             self.freeze_bc()
             self.bc_actor.load_state_dict(state["bc_actor"])
             self.bc_encoder.load_state_dict(state["bc_encoder"])
+        if self.actor_ema is not None:  # after freeze_bc, which resets it; none saved: the actor
+            self.actor_ema.load_state_dict(state.get("actor_ema", state["actor"]))
 
 
 def load_agent(

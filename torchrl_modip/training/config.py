@@ -133,6 +133,8 @@ class PolicyConfig:
     dropout: float = _default(DiffusionChunkPolicy, "dropout")  # [D]
     emb_dim: int = _default(DiffusionChunkPolicy, "emb_dim")  # [D] diffusion step embedding
     mlp_dim: int = _default(GaussianChunkPolicy, "mlp_dim")  # [ours] TD-MPC2's MLP width
+    # [Diffusion Policy] 0: act with the trained weights; else an EMA of them, started at BC
+    ema_decay: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -458,6 +460,7 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("policy.hidden", lambda v: v > 0, _POSITIVE),
     ("policy.blocks", lambda v: v > 0, _POSITIVE),
     ("policy.dropout", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
+    ("policy.ema_decay", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
     ("planner.horizon", lambda v: v > 0, _POSITIVE),
     ("planner.num_samples", lambda v: v > 0, _POSITIVE),
     ("planner.num_prior_samples", lambda v: v >= 0, "must be >= 0"),

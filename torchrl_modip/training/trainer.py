@@ -561,6 +561,7 @@ class MODIPTrainer:
         metrics = self._model_update(batch)
         self.distill_loss.reg_coef = self.reg_schedule(t)
         metrics.update(self._policy_update(batch, self.distill_loss))
+        self.agent.update_ema()
         metrics["beta"] = self.buffer.beta(t)
         metrics["lambda"] = self.distill_loss.reg_coef
         metrics["online_fraction"] = batch.get("is_online")[:, 0].float().mean()
