@@ -133,8 +133,7 @@ class PolicyConfig:
     dropout: float = _default(DiffusionChunkPolicy, "dropout")  # [D]
     emb_dim: int = _default(DiffusionChunkPolicy, "emb_dim")  # [D] diffusion step embedding
     mlp_dim: int = _default(GaussianChunkPolicy, "mlp_dim")  # [ours] TD-MPC2's MLP width
-    # [Diffusion Policy] 0: act with the trained weights; else an EMA of them, started at BC
-    ema_decay: float = 0.0
+    ema_decay: float = 0.0  # [ours] 0: act with the trained DP; else its EMA (from BC, issue 10)
 
 
 @dataclass(frozen=True)
