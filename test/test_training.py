@@ -373,7 +373,7 @@ def test_ema_of_the_dp_acts_and_survives_a_checkpoint(minari_root, tmp_path):
     """policy.ema_decay > 0: the planner's prior and the policy alone are the EMA, which starts
     at BC and takes one lerp per online update (buffers copied); a checkpoint restores it, and
     without the option the trained actor acts."""
-    agent = MODIPTrainer(hopper_cfg(minari_root, tmp_path / "raw")).agent
+    agent = MODIPAgent(hopper_cfg(minari_root, tmp_path), obs_dim=11, action_dim=3)
     assert agent.actor_ema is None and agent.acting_actor is agent.actor
     assert "actor_ema" not in agent.agent_state()
 

@@ -46,8 +46,7 @@ class MODIPAgent(nn.Module):
 
     With ``policy.ema_decay > 0`` the DP that acts (the planner's prior and the policy alone)
     is :attr:`acting_actor`, an EMA of the trained actor reset to it when BC is frozen, as
-    Diffusion Policy evaluates its EMA: one update's weights can act far worse than the average
-    around them (README, issue 10).
+    Diffusion Policy acts with its EMA (measured on hopper-medium: README, issue 10).
     """
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):
@@ -140,7 +139,7 @@ class MODIPAgent(nn.Module):
         return TensorDictSequential(self.world_model, condition, self.acting_actor)
 
     def train(self, mode: bool = True) -> MODIPAgent:
-        """Like ``nn.Module.train``, but the frozen BC policy stays in eval mode."""
+        """Like ``nn.Module.train``, but the frozen BC policy and the EMA stay in eval mode."""
         super().train(mode)
         for frozen in (self.actor_ema, self.bc_actor, self.bc_encoder):
             if frozen is not None:
