@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import shutil
+import signal
 
 import pytest
 import torch
@@ -18,6 +19,7 @@ from torchrl_modip.collect import collect, collect_replay
 from torchrl_modip.collect import main as collect_main
 from torchrl_modip.data.loaders import check_dataset_matches_env, load_minari
 from torchrl_modip.envs import make_env
+from torchrl_modip.runtime import RunStopped
 from torchrl_modip.training.checkpoint import load_checkpoint, save_checkpoint
 
 
@@ -137,6 +139,36 @@ def test_resume_continues_without_repeating_a_step(run_dir, tmp_path):
     assert torch.equal(replay["observation"][:200], before["replay"]["observation"])
     assert replay["next", "done"][199].item()  # the interrupted episode ends there
     assert behaviour.main(argv + ["total_steps=300", "resume=true"]) == 0  # nothing left
+    assert _log_steps(resumed) == [100, 200, 300]
+
+
+def test_behaviour_stops_on_sigterm_with_a_checkpoint_and_resumes(run_dir, tmp_path, monkeypatch):
+    """SIGTERM between evaluations writes ``last.pt`` at the batch boundary; the resumed run
+    takes no step twice and evaluates where an uninterrupted one would."""
+    resumed = tmp_path / "hopper"
+    shutil.copytree(run_dir, resumed)
+    updates_before = load_checkpoint(resumed / "last.pt")["counters"]["updates"]
+    update, calls = SACAgent.update, []
+
+    def update_then_signal(self, batch):
+        calls.append(1)
+        if len(calls) == 25:  # env step 225, between evaluations
+            signal.raise_signal(signal.SIGTERM)
+        return update(self, batch)
+
+    monkeypatch.setattr(SACAgent, "update", update_then_signal)
+    argv = ["task=hopper", f"run_dir={resumed}", "resume=true"] + TINY
+    with pytest.raises(RunStopped) as info:
+        behaviour.main(argv + ["total_steps=300"])
+    assert info.value.code == 128 + signal.SIGTERM
+    state = load_checkpoint(resumed / "last.pt")
+    assert state["counters"]["env_steps"] == 230 and len(state["replay"]) == 230
+    assert _log_steps(resumed) == [100, 200]
+    monkeypatch.undo()
+    assert behaviour.main(argv + ["total_steps=300"]) == 0
+    after = load_checkpoint(resumed / "last.pt")
+    assert after["counters"]["env_steps"] == 300
+    assert after["counters"]["updates"] == updates_before + 100  # one per env step, none twice
     assert _log_steps(resumed) == [100, 200, 300]
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from torch import nn
 
 from torchrl_modip.baselines import make_replay_buffer, rlpd
 from torchrl_modip.collect import collect
+from torchrl_modip.runtime import RunStopped
 from torchrl_modip.train import compose
 from torchrl_modip.training.config import TrainConfig
 
@@ -134,6 +136,36 @@ def test_rlpd_runs_writes_results_and_resumes(minari_root, tmp_path):
     assert results["updates"] == 300 - 50 and results["env_steps"] == 300
     assert _log_steps(run_dir) == [0, 100, 200, 300]
     assert rlpd.main(args + ["total_steps=300", "resume=true"]) == 0  # nothing left to do
+
+
+def test_rlpd_stops_on_sigterm_with_a_checkpoint_and_resumes(minari_root, tmp_path, monkeypatch):
+    """SIGTERM mid-interval: ``last.pt`` is written at the batch boundary (no evaluation lost or
+    repeated) and ``resume=true`` reaches the same end as an uninterrupted run."""
+    run_dir = tmp_path / "rlpd"
+    args = ["task=hopper", f"dataset={DATASET}", f"dataset_root={minari_root}", *RLPD_TINY]
+    args += [f"run_dir={run_dir}", "eval_every=100", "seed=3"]
+    update, calls = rlpd.RLPDAgent.update, []
+
+    def update_then_signal(self, batches):
+        calls.append(1)
+        if len(calls) == 25:  # env step 75, between evaluations
+            signal.raise_signal(signal.SIGTERM)
+        return update(self, batches)
+
+    monkeypatch.setattr(rlpd.RLPDAgent, "update", update_then_signal)
+    with pytest.raises(RunStopped) as info:
+        rlpd.main(args + ["total_steps=200"])
+    assert info.value.code == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are restored
+    state = torch.load(run_dir / "last.pt", weights_only=False)
+    assert state["counters"]["env_steps"] == 80  # the end of the batch it arrived in
+    assert state["counters"]["updates"] == 30 and len(state["replay"]) == 80
+    assert _log_steps(run_dir) == [0]
+    monkeypatch.undo()
+    assert rlpd.main(args + ["total_steps=200", "resume=true"]) == 0
+    results = json.loads((run_dir / "results.json").read_text())
+    assert [h["env_steps"] for h in results["history"]] == [0, 100, 200]
+    assert results["updates"] == 200 - 50 and _log_steps(run_dir) == [0, 100, 200]
 
 
 def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):

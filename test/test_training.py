@@ -21,6 +21,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
 from torchrl_modip.envs import TASKS
+from torchrl_modip.evaluate import parse_args as evaluate_args
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.nn import Mish
@@ -405,6 +406,9 @@ def test_ema_of_the_dp_acts_and_survives_a_checkpoint(minari_root, tmp_path):
     )
     acting = load_policy(ckpt, mode="policy").module[-1]
     torch.testing.assert_close(torch.cat([p.flatten() for p in acting.parameters()]), before)
+    trained = load_policy(ckpt, mode="policy", ema=False).module[-1]  # `evaluate ema=false`
+    torch.testing.assert_close(torch.cat([p.flatten() for p in trained.parameters()]), actor)
+    assert evaluate_args([f"checkpoint={ckpt}", "ema=false"])["ema"] is False
     with pytest.raises(ConfigError, match="policy.ema_decay"):
         compose_cfg("policy.ema_decay=1.0")
 

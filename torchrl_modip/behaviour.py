@@ -36,6 +36,8 @@ and SAC settings, up to ``total_steps`` (which may be larger than before), and c
 back to the checkpoint's rows, so no env step is taken or logged twice. An interrupted env
 episode is not resumed (a MuJoCo state is not checkpointed): its last stored transition is marked
 truncated and collection starts a new episode, reset with seed ``seed + env_steps``.
+SIGTERM/SIGINT stop the run after the current batch's updates with ``last.pt`` written (one
+line, exit code 128 + the signal: ``runtime.RunStopped``), so ``resume=true`` loses nothing.
 """
 
 from __future__ import annotations
@@ -58,6 +60,7 @@ from tqdm import tqdm
 from torchrl_modip.baselines import TRANSITION_KEYS, SACAgent, SACConfig, make_replay_buffer
 from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.envs import make_env, task_info
+from torchrl_modip.runtime import RunStopped, StopSignals
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
     rng_state,
@@ -265,48 +268,56 @@ def train_behaviour(
     last_row = (counters.env_steps, counters.wall_time_s)
     bar = tqdm(total=total_steps, initial=counters.env_steps, disable=not progress, desc=task)
     try:
-        for batch in collector:
-            batch = batch.reshape(-1).select(*TRANSITION_KEYS)
-            buffer.extend(batch)
-            interval.add_steps(batch)
-            counters.env_steps += batch.numel()
-            bar.update(batch.numel())
-            if counters.env_steps >= warmup:
-                for _ in range(batch.numel()):
-                    interval.add_update(agent.update(buffer.sample()))
-                    counters.updates += 1
-            if counters.env_steps % eval_every and counters.env_steps < total_steps:
-                continue
-            result = evaluate(
-                agent.actor,
-                eval_env,
-                eval_episodes,
-                sparse=False,
-                max_steps=info.max_episode_steps,
-                seed=seed + EVAL_SEED_OFFSET,
-            )
-            counters.wall_time_s = last_row[1] + time.perf_counter() - start
-            start, steps_per_s = time.perf_counter(), 0.0
-            if counters.wall_time_s > last_row[1]:
-                steps_per_s = (counters.env_steps - last_row[0]) / (
-                    counters.wall_time_s - last_row[1]
-                )
-            last_row = (counters.env_steps, counters.wall_time_s)
-            _append_log(
-                log,
-                {
-                    "env_steps": counters.env_steps,
-                    "updates": counters.updates,
-                    "wall_time_s": round(counters.wall_time_s, 1),
-                    "steps_per_s": round(steps_per_s, 2),
-                    "eval_return_mean": result.return_mean,
-                    "eval_return_min": min(result.returns),
-                    "eval_return_max": max(result.returns),
-                    **interval.row(),
-                },
-            )
-            _save(run_dir, task, seed, agent, counters, thresholds, result, buffer)
-            bar.set_postfix(eval=f"{result.return_mean:.0f}")
+        with StopSignals() as stop:
+            for batch in collector:
+                batch = batch.reshape(-1).select(*TRANSITION_KEYS)
+                buffer.extend(batch)
+                interval.add_steps(batch)
+                counters.env_steps += batch.numel()
+                bar.update(batch.numel())
+                if counters.env_steps >= warmup:
+                    for _ in range(batch.numel()):
+                        interval.add_update(agent.update(buffer.sample()))
+                        counters.updates += 1
+                if counters.env_steps % eval_every == 0 or counters.env_steps >= total_steps:
+                    result = evaluate(
+                        agent.actor,
+                        eval_env,
+                        eval_episodes,
+                        sparse=False,
+                        max_steps=info.max_episode_steps,
+                        seed=seed + EVAL_SEED_OFFSET,
+                    )
+                    counters.wall_time_s = last_row[1] + time.perf_counter() - start
+                    start, steps_per_s = time.perf_counter(), 0.0
+                    if counters.wall_time_s > last_row[1]:
+                        steps_per_s = (counters.env_steps - last_row[0]) / (
+                            counters.wall_time_s - last_row[1]
+                        )
+                    last_row = (counters.env_steps, counters.wall_time_s)
+                    _append_log(
+                        log,
+                        {
+                            "env_steps": counters.env_steps,
+                            "updates": counters.updates,
+                            "wall_time_s": round(counters.wall_time_s, 1),
+                            "steps_per_s": round(steps_per_s, 2),
+                            "eval_return_mean": result.return_mean,
+                            "eval_return_min": min(result.returns),
+                            "eval_return_max": max(result.returns),
+                            **interval.row(),
+                        },
+                    )
+                    _save(run_dir, task, seed, agent, counters, thresholds, result, buffer)
+                    bar.set_postfix(eval=f"{result.return_mean:.0f}")
+                elif stop.signum is not None:  # mid-interval: the next row spans the resume
+                    counters.wall_time_s = last_row[1] + time.perf_counter() - start
+                    _save(run_dir, task, seed, agent, counters, (), result, buffer)
+                if stop.signum is not None and counters.env_steps < total_steps:
+                    raise stop.stopped(f"env step {counters.env_steps}", run_dir / "last.pt")
+    except RunStopped as stopped:
+        print(stopped, file=sys.stderr)
+        raise
     finally:
         bar.close()
         collector.shutdown()
@@ -315,8 +326,9 @@ def train_behaviour(
 
 
 def _save(run_dir, task, seed, agent, counters, thresholds, result, buffer) -> None:
-    """Threshold snapshots first, then ``last.pt``: a crash in between re-crosses on resume."""
-    summary = result.summary()
+    """Threshold snapshots first, then ``last.pt``: a crash in between re-crosses on resume.
+    ``result`` is the last evaluation (``None`` when a resumed run stops before its first)."""
+    summary = None if result is None else result.summary()
     for threshold in thresholds:
         if threshold not in counters.crossed and result.return_mean >= threshold:
             snapshot = {

@@ -1,11 +1,13 @@
 """Evaluate a saved MODIP agent.
 
     python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] [mode=planner|policy|bc]
-        [seed=0] [device=cpu] [max_steps=<task's>] [planner.<setting>=<value> ...]
+        [seed=0] [device=cpu] [max_steps=<task's>] [ema=true] [planner.<setting>=<value> ...]
 
 ``mode=planner`` (default) acts with the DP-guided planner, ``policy`` with the fine-tuned
 diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all deterministic, on the
-checkpoint's task (its env settings from the saved config). ``planner.<setting>=<value>``
+checkpoint's task (its env settings from the saved config). With ``policy.ema_decay > 0`` the
+DP acts (alone and as the planner's prior) with its EMA, as in the run; ``ema=false`` acts with
+its trained weights instead. ``planner.<setting>=<value>``
 replaces one of the saved planner settings (``PlannerConfig``), e.g.
 ``planner.num_prior_samples=128 planner.terminal=none`` to see how the planner ranks its prior's
 candidates alone. Prints one JSON line: the mean return (dense tasks) or success rate (sparse
@@ -19,13 +21,13 @@ from collections.abc import Callable, Mapping, Sequence
 
 import yaml
 
-from torchrl_modip.cli import parse_key_values, positive_int, run_main
+from torchrl_modip.cli import boolean, parse_key_values, positive_int, run_main
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 
 USAGE = (
     "usage: python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] "
-    "[mode=planner|policy|bc] [seed=0] [device=cpu] [max_steps=N]"
+    "[mode=planner|policy|bc] [seed=0] [device=cpu] [max_steps=N] [ema=true|false]"
 )
 _MODES = ("planner", "policy", "bc")
 
@@ -43,6 +45,7 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "seed": int,
     "device": str,
     "max_steps": positive_int,
+    "ema": boolean,
 }
 
 
@@ -66,12 +69,13 @@ def run(
     seed: int = 0,
     device: str = "cpu",
     max_steps: int | None = None,
+    ema: bool = True,
     planner: Mapping[str, object] | None = None,
 ) -> dict:
     """Evaluate the agent of ``checkpoint``, with the saved planner settings that ``planner``
     names replaced (``{"planner.terminal": "none"}``); returns the JSON-ready summary, with
     those settings as the planner was built with them."""
-    agent, cfg = load_agent(checkpoint, device)
+    agent, cfg = load_agent(checkpoint, device, ema=ema)
     cfg = cfg.replace(**(planner or {}))  # a ConfigError names a bad setting or value
     if mode == "planner":
         policy = agent.planner(cfg.planner, exploration_std=0.0)
@@ -90,6 +94,8 @@ def run(
         desc=f"eval {mode}",
     )
     summary = {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode}
+    if agent.ema_decay > 0:
+        summary["ema"] = agent.actor_ema is not None
     replaced = {key: getattr(cfg.planner, key.split(".", 1)[1]) for key in planner or {}}
     return {**summary, "planner": replaced, **result.summary()}
 

@@ -13,6 +13,10 @@ buffers of that size back to the kernel when they are freed (``mmap`` chunks, or
 heap top), so the next plan takes a page fault for every 4 KiB page again. Measured with the
 paper's planner budget on the 2-vCPU machine: 270 to 29,000 minor faults per plan depending on
 the process's heap history, and plans 1.2–1.5× slower; with freed memory kept, 0 faults.
+
+:class:`StopSignals` and :class:`RunStopped` are how every long-running entry point (the MODIP
+trainer, the SAC behaviour trainer, RLPD) stops on SIGTERM/SIGINT: at a step boundary, with a
+checkpoint, in one line and exit code 128 + the signal.
 """
 
 from __future__ import annotations
@@ -20,10 +24,18 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import shutil
+import signal
+import threading
 
 import torch
 
-__all__ = ["fast_bfloat16", "keep_freed_memory", "resolve_precision"]
+__all__ = [
+    "RunStopped",
+    "StopSignals",
+    "fast_bfloat16",
+    "keep_freed_memory",
+    "resolve_precision",
+]
 
 _M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
 _MMAP_THRESHOLD_MAX = 32 * 1024 * 1024  # glibc's largest accepted value on 64-bit systems
@@ -75,3 +87,57 @@ def resolve_precision(
     compiled = fast if compile == "auto" else bool(compile)
     note = f"{'bfloat16' if bf16 else 'float32'}, {'compiled' if compiled else 'eager'} ({why})"
     return (torch.bfloat16 if bf16 else None), compiled, note
+
+
+class RunStopped(SystemExit):
+    """The run stopped before its end; ``str()`` is the one line that says why.
+
+    A ``SystemExit`` so that an entry point which does not catch it exits with ``code`` and
+    no traceback (the trainer has already printed the line); library callers can catch it.
+    Codes: 128 + the signal number for SIGTERM/SIGINT (a checkpoint was written), 1 for a
+    checkpoint that cannot be written or for diverging updates (the last good one is kept).
+    """
+
+    def __init__(self, message: str, code: int):
+        super().__init__(code)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class StopSignals:
+    """``with StopSignals() as stop:`` SIGTERM and SIGINT set ``stop.signum`` instead of
+    killing the process, so the loops can stop at a boundary with a checkpoint; a second
+    signal acts at once through the previous handler. The previous handlers come back on
+    exit. Outside the main thread (where Python cannot install handlers) nothing changes."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+            return
+        signal.signal(signum, self._previous[signum])
+        signal.raise_signal(signum)
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def stopped(self, where: str, checkpoint) -> RunStopped:
+        """The :class:`RunStopped` to raise after a signal, once ``checkpoint`` is written."""
+        name = signal.Signals(self.signum).name
+        return RunStopped(
+            f"stopped by {name} at {where}: checkpoint {checkpoint}; resume=true continues",
+            128 + self.signum,
+        )

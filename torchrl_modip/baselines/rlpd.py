@@ -43,6 +43,8 @@ and ``results.json``: ``{"task", "seed", "method": "rlpd", "metric", "final", "h
 when there is none) with the checkpoint's task, data and settings, up to ``total_steps``, and
 cuts ``log.csv`` back to the checkpoint's rows, so no env step is taken or logged twice; the
 interrupted env episode is marked truncated and a new one is reset with seed ``seed + env_steps``.
+SIGTERM/SIGINT stop the run after the current batch's updates with ``last.pt`` written (one
+line, exit code 128 + the signal: ``runtime.RunStopped``), so ``resume=true`` loses nothing.
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.data import DatasetError
 from torchrl_modip.data.loaders import check_dataset_matches_env
 from torchrl_modip.envs import DatasetKind
+from torchrl_modip.runtime import RunStopped, StopSignals
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
     rng_state,
@@ -421,6 +424,21 @@ def train_rlpd(
     interval = _Interval()
     start, last_row = time.perf_counter(), (counters.env_steps, counters.wall_time_s)
 
+    def save() -> None:
+        checkpoint = {
+            "task": asdict(task),
+            "seed": seed,
+            "agent": agent.state_dict(),
+            "counters": asdict(counters),
+            "history": history,
+            "rng": rng_state(),
+            # A clone: a slice of the storage would pickle its whole preallocated capacity.
+            "replay": online[: len(online)].select(*TRANSITION_KEYS).clone()
+            if len(online)
+            else None,
+        }
+        save_checkpoint(checkpoint, last)
+
     def eval_and_save() -> dict:
         nonlocal start, last_row
         eval_start = time.perf_counter()
@@ -450,19 +468,7 @@ def train_rlpd(
         }
         _write_log(log, [row], append=True)
         history.append({"env_steps": counters.env_steps, "policy": result.metric})
-        checkpoint = {
-            "task": asdict(task),
-            "seed": seed,
-            "agent": agent.state_dict(),
-            "counters": asdict(counters),
-            "history": history,
-            "rng": rng_state(),
-            # A clone: a slice of the storage would pickle its whole preallocated capacity.
-            "replay": online[: len(online)].select(*TRANSITION_KEYS).clone()
-            if len(online)
-            else None,
-        }
-        save_checkpoint(checkpoint, last)  # before results.json: a finished result is saved
+        save()  # before results.json: a finished result is saved
         results = _results(task, seed, agent, counters, history, result.summary())
         write_results(run_dir, results)
         bar.set_postfix(eval=f"{result.metric:.3g}")
@@ -471,21 +477,30 @@ def train_rlpd(
     bar = tqdm(total=total_steps, initial=counters.env_steps, disable=not progress, desc="rlpd")
     results = None
     try:
-        if not history:
-            results = eval_and_save()
-        for batch in collector:
-            batch = batch.reshape(-1).select(*TRANSITION_KEYS)
-            online.extend(batch)
-            interval.add_steps(batch)
-            counters.env_steps += batch.numel()
-            bar.update(batch.numel())
-            # One round per env step past the warm-up (env step i >= warmup, as RLPD).
-            for _ in range(min(batch.numel(), counters.env_steps - cfg.warmup)):
-                batches = sample_symmetric(offline, online, cfg.utd, cfg.batch_size)
-                interval.add_update(agent.update(batches))
-                counters.updates += cfg.utd
-            if counters.env_steps % eval_every == 0 or counters.env_steps >= total_steps:
+        with StopSignals() as stop:
+            if not history:
                 results = eval_and_save()
+            for batch in collector:
+                batch = batch.reshape(-1).select(*TRANSITION_KEYS)
+                online.extend(batch)
+                interval.add_steps(batch)
+                counters.env_steps += batch.numel()
+                bar.update(batch.numel())
+                # One round per env step past the warm-up (env step i >= warmup, as RLPD).
+                for _ in range(min(batch.numel(), counters.env_steps - cfg.warmup)):
+                    batches = sample_symmetric(offline, online, cfg.utd, cfg.batch_size)
+                    interval.add_update(agent.update(batches))
+                    counters.updates += cfg.utd
+                if counters.env_steps % eval_every == 0 or counters.env_steps >= total_steps:
+                    results = eval_and_save()
+                elif stop.signum is not None:  # mid-interval: the next row spans the resume
+                    counters.wall_time_s = last_row[1] + time.perf_counter() - start
+                    save()
+                if stop.signum is not None and counters.env_steps < total_steps:
+                    raise stop.stopped(f"env step {counters.env_steps}", last)
+    except RunStopped as stopped:
+        print(stopped, file=sys.stderr)
+        raise
     finally:
         bar.close()
         collector.shutdown()

@@ -209,27 +209,35 @@ class MODIPAgent(nn.Module):
 
 
 def load_agent(
-    path: str | Path, device: str | torch.device = "cpu"
+    path: str | Path, device: str | torch.device = "cpu", *, ema: bool = True
 ) -> tuple[MODIPAgent, TrainConfig]:
-    """Rebuild the agent of a checkpoint written by the trainer, in eval mode on ``device``."""
+    """Rebuild the agent of a checkpoint written by the trainer, in eval mode on ``device``;
+    ``ema=False`` drops the DP's EMA (``policy.ema_decay > 0``) so the trained weights act."""
     ckpt = load_checkpoint(path, map_location=device)
     if "agent" not in ckpt or "config" not in ckpt:
         raise ValueError(f"{path}: not a MODIP training checkpoint (no 'agent'/'config' entry)")
     cfg = TrainConfig.from_checkpoint(ckpt["config"])
     agent = MODIPAgent(cfg, ckpt["obs_dim"], ckpt["action_dim"])
     agent.load_agent_state(ckpt["agent"])
+    if not ema:
+        agent.actor_ema = None
     return agent.to(device).eval(), cfg
 
 
 def load_policy(
-    path: str | Path, device: str | torch.device = "cpu", *, mode: str = "planner"
+    path: str | Path,
+    device: str | torch.device = "cpu",
+    *,
+    mode: str = "planner",
+    ema: bool = True,
 ) -> TensorDictModuleBase:
     """A TorchRL policy (reads ``"observation"``, writes ``"action"``) from a checkpoint.
 
     ``mode="planner"`` (default) is MODIP's acting policy, the DP-guided planner, without
     exploration noise; ``"policy"`` the fine-tuned actor alone; ``"bc"`` the frozen BC one.
+    ``ema=False``: the trained DP acts where the run acted with its EMA (:func:`load_agent`).
     """
-    agent, cfg = load_agent(path, device)
+    agent, cfg = load_agent(path, device, ema=ema)
     if mode == "planner":
         return agent.planner(cfg.planner, exploration_std=0.0)
     if mode in ("policy", "bc"):

@@ -41,9 +41,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import random
-import signal
 import sys
-import threading
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -60,7 +58,7 @@ from tqdm import tqdm
 from torchrl_modip.data import check_dataset_matches_env
 from torchrl_modip.modules import POLICY_COND_KEY
 from torchrl_modip.objectives import DiffusionBCLoss
-from torchrl_modip.runtime import resolve_precision
+from torchrl_modip.runtime import RunStopped, StopSignals, resolve_precision
 from torchrl_modip.training.checkpoint import (
     CHECKPOINT_VERSION,
     load_checkpoint_or_previous,
@@ -121,52 +119,6 @@ def _make_collect_env(task: TaskConfig, seed: int, primer: Transform) -> EnvBase
     env = make_task_env(task, seed=seed, primer=primer)
     env.append_transform(RewardSum())
     return env
-
-
-class RunStopped(SystemExit):
-    """The run stopped before its end; ``str()`` is the one line that says why.
-
-    A ``SystemExit`` so that an entry point which does not catch it exits with ``code`` and
-    no traceback (the trainer has already printed the line); library callers can catch it.
-    Codes: 128 + the signal number for SIGTERM/SIGINT (a checkpoint was written), 1 for a
-    checkpoint that cannot be written or for diverging updates (the last good one is kept).
-    """
-
-    def __init__(self, message: str, code: int):
-        super().__init__(code)
-        self.message = message
-
-    def __str__(self) -> str:
-        return self.message
-
-
-class _StopSignals:
-    """``with _StopSignals() as stop:`` SIGTERM and SIGINT set ``stop.signum`` instead of
-    killing the process, so the loops can stop at a boundary with a checkpoint; a second
-    signal acts at once through the previous handler. The previous handlers come back on
-    exit. Outside the main thread (where Python cannot install handlers) nothing changes."""
-
-    SIGNALS = (signal.SIGTERM, signal.SIGINT)
-
-    def __init__(self):
-        self.signum: int | None = None
-        self._previous: dict = {}
-
-    def __enter__(self) -> _StopSignals:
-        if threading.current_thread() is threading.main_thread():
-            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
-        return self
-
-    def _handle(self, signum, frame) -> None:
-        if self.signum is None:
-            self.signum = signum
-            return
-        signal.signal(signum, self._previous[signum])
-        signal.raise_signal(signum)
-
-    def __exit__(self, *exc) -> None:
-        for sig, handler in self._previous.items():
-            signal.signal(sig, handler)
 
 
 class MODIPTrainer:
@@ -248,7 +200,7 @@ class MODIPTrainer:
             write_config(cfg, self.run_dir)
             self.logger = make_logger(cfg, self.run_dir)
         self.timer = Timer(self.state.timings)
-        self._stop = _StopSignals()
+        self._stop = StopSignals()
         self._nonfinite_streak = 0  # consecutive skipped updates (not checkpointed)
 
     # ------------------------------------------------------------------ public
@@ -311,16 +263,12 @@ class MODIPTrainer:
         if self._stop.signum is None:
             return
         path = self.run_dir / CHECKPOINT if saved else self.save()
-        name = signal.Signals(self._stop.signum).name
         where = f"stage {self.state.stage}, " + (
             f"env step {self.state.env_steps}"
             if self.state.stage == "online"
             else f"update {self.state.stage_step}"
         )
-        raise RunStopped(
-            f"stopped by {name} at {where}: checkpoint {path}; resume=true continues",
-            128 + self._stop.signum,
-        )
+        raise self._stop.stopped(where, path)
 
     def _record(self, logs: dict[str, list], metrics: dict) -> None:
         """Keep an update's metrics for the next log line and count a skipped update."""
