@@ -266,6 +266,39 @@ def train_behaviour(
     interval, result = _Interval(), None
     start = time.perf_counter()
     last_row = (counters.env_steps, counters.wall_time_s)
+
+    def eval_and_save() -> EvalResult:
+        nonlocal start, last_row
+        result = evaluate(
+            agent.actor,
+            eval_env,
+            eval_episodes,
+            sparse=False,
+            max_steps=info.max_episode_steps,
+            seed=seed + EVAL_SEED_OFFSET,
+        )
+        counters.wall_time_s = last_row[1] + time.perf_counter() - start
+        start, steps_per_s = time.perf_counter(), 0.0
+        if counters.wall_time_s > last_row[1]:
+            steps_per_s = (counters.env_steps - last_row[0]) / (counters.wall_time_s - last_row[1])
+        last_row = (counters.env_steps, counters.wall_time_s)
+        _append_log(
+            log,
+            {
+                "env_steps": counters.env_steps,
+                "updates": counters.updates,
+                "wall_time_s": round(counters.wall_time_s, 1),
+                "steps_per_s": round(steps_per_s, 2),
+                "eval_return_mean": result.return_mean,
+                "eval_return_min": min(result.returns),
+                "eval_return_max": max(result.returns),
+                **interval.row(),
+            },
+        )
+        _save(run_dir, task, seed, agent, counters, thresholds, result, buffer)
+        bar.set_postfix(eval=f"{result.return_mean:.0f}")
+        return result
+
     bar = tqdm(total=total_steps, initial=counters.env_steps, disable=not progress, desc=task)
     try:
         with StopSignals() as stop:
@@ -280,36 +313,7 @@ def train_behaviour(
                         interval.add_update(agent.update(buffer.sample()))
                         counters.updates += 1
                 if counters.env_steps % eval_every == 0 or counters.env_steps >= total_steps:
-                    result = evaluate(
-                        agent.actor,
-                        eval_env,
-                        eval_episodes,
-                        sparse=False,
-                        max_steps=info.max_episode_steps,
-                        seed=seed + EVAL_SEED_OFFSET,
-                    )
-                    counters.wall_time_s = last_row[1] + time.perf_counter() - start
-                    start, steps_per_s = time.perf_counter(), 0.0
-                    if counters.wall_time_s > last_row[1]:
-                        steps_per_s = (counters.env_steps - last_row[0]) / (
-                            counters.wall_time_s - last_row[1]
-                        )
-                    last_row = (counters.env_steps, counters.wall_time_s)
-                    _append_log(
-                        log,
-                        {
-                            "env_steps": counters.env_steps,
-                            "updates": counters.updates,
-                            "wall_time_s": round(counters.wall_time_s, 1),
-                            "steps_per_s": round(steps_per_s, 2),
-                            "eval_return_mean": result.return_mean,
-                            "eval_return_min": min(result.returns),
-                            "eval_return_max": max(result.returns),
-                            **interval.row(),
-                        },
-                    )
-                    _save(run_dir, task, seed, agent, counters, thresholds, result, buffer)
-                    bar.set_postfix(eval=f"{result.return_mean:.0f}")
+                    result = eval_and_save()
                 elif stop.signum is not None:  # mid-interval: the next row spans the resume
                     counters.wall_time_s = last_row[1] + time.perf_counter() - start
                     _save(run_dir, task, seed, agent, counters, (), result, buffer)
