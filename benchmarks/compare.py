@@ -1,4 +1,5 @@
-"""The comparison grid: BC, MODIP (planner and policy only), MLP prior and RLPD x seeds, one task.
+"""The comparison grid: BC, MODIP (planner and policy only), BC continued, MLP prior and RLPD
+x seeds, one task.
 
     python benchmarks/compare.py grid=<grid.yaml> [key=value ...]
     python benchmarks/compare.py task=hopper dataset=local/hopper/medium-v0 seeds=[0,1,2] \\
@@ -8,29 +9,39 @@
 Keys (``GridConfig``; a ``grid=`` YAML file gives them as a mapping, ``key=value`` arguments
 override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset``,
 ``dataset_kind``, ``dataset_root`` (default: the task's own data and loader), ``seeds``,
-``methods`` (any of ``modip``, ``prior_mlp``, ``rlpd``), ``total_steps`` (the online env-step
-budget of every method: MODIP's ``online.total_steps``, RLPD's ``total_steps``), ``eval_every``,
-``eval_episodes``, ``max_episode_steps`` (default: the task's), ``modip`` and ``rlpd`` (lists of
-extra ``key=value`` arguments for those entry points, e.g. ``[preset=quick]``, ``[utd=5]``),
-``grid_dir`` and ``mode`` (``run`` or ``report``).
+``methods`` (any of ``modip``, ``bc_continued``, ``prior_mlp``, ``rlpd``), ``total_steps``
+(the online env-step budget of every method: MODIP's ``online.total_steps``, RLPD's
+``total_steps``), ``eval_every``, ``eval_episodes``, ``last_evals`` (the table's second
+read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_episode_steps``
+(default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
+those entry points, e.g. ``[preset=quick]``, ``[utd=5]``), ``grid_dir`` and ``mode`` (``run``
+or ``report``).
 
 Why here and not in the package: it drives ``examples/modip_d4rl.py``, which is not installed
 with the library, and it is an experiment, not a part to compose.
 
 What it does: each (method, seed) is one subprocess with its own run directory
-``<grid_dir>/<method>-s<seed>`` (output in its ``grid.log``): ``modip`` is one run of
-``examples/modip_d4rl.py`` and gives BC (the pretrained DP), the MODIP planner and the
-fine-tuned DP alone; ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP
-prior, paper Table 2), reported by its planner; ``rlpd`` is ``python -m
-torchrl_modip.baselines.rlpd``. Every method gets the same data (never downloaded, never a
-recorded fallback), budget, episode length and evaluation (``eval_episodes`` deterministic
-episodes, reset seeds ``seed + 10000 + i``). A run is finished when its ``results.json`` has an
-evaluation at ``total_steps``; a rerun of the grid skips finished runs and resumes the others
-from their checkpoints. Then, from the finished runs, it writes ``<grid_dir>/table.md`` (mean ±
-sample std over seeds of the final metric per method, BC included), ``<grid_dir>/<task>.png``
-(metric vs env steps, a band of ± one std over seeds per method, BC as a horizontal line) and
-``<grid_dir>/summary.json``. Exit status: 0 when every run finished, 1 when some did not (the
-table then says which are missing), 2 on a bad argument.
+``<grid_dir>/<method>-s<seed>`` (output in its ``grid.log``):
+
+- ``modip`` is one run of ``examples/modip_d4rl.py``; it gives BC (the pretrained DP), the
+  MODIP planner and the fine-tuned DP alone;
+- ``bc_continued`` is the same with ``ablation=bc_continued``: the DP keeps behaviour-cloning
+  the offline data for as many updates as MODIP distils, the control the DP alone must beat;
+  it is reported by its DP alone and by its planner (MODIP without distillation);
+- ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP prior, paper
+  Table 2), reported by its planner;
+- ``rlpd`` is ``python -m torchrl_modip.baselines.rlpd``.
+
+Every method gets the same data (never downloaded, never a recorded fallback), budget, episode
+length and evaluation (``eval_episodes`` deterministic episodes, reset seeds
+``seed + 10000 + i``). A run is finished when its ``results.json`` has an evaluation at
+``total_steps``; a rerun of the grid skips finished runs and resumes the others from their
+checkpoints. Then, from the finished runs, it writes ``<grid_dir>/table.md`` (mean ± sample std
+over seeds of the final metric per method, BC included, and of each seed's mean over its last
+``last_evals`` evaluations), ``<grid_dir>/<task>.png`` (metric vs env steps, a band of ± one
+std over seeds per method, BC as a horizontal line) and ``<grid_dir>/summary.json``. Exit
+status: 0 when every run finished, 1 when some did not (the table then says which are
+missing), 2 on a bad argument.
 """
 
 from __future__ import annotations
@@ -66,6 +77,12 @@ METHODS = {
     "modip": Method(
         "modip", "none", (("MODIP (planner)", "planner"), ("MODIP (policy only)", "policy"))
     ),
+    # The DP-alone control: BC trained as long as MODIP distils, in the same pipeline.
+    "bc_continued": Method(
+        "modip",
+        "bc_continued",
+        (("BC continued (policy only)", "policy"), ("MODIP, no distillation (planner)", "planner")),
+    ),
     "prior_mlp": Method("modip", "prior_mlp", (("MLP prior (planner)", "planner"),)),
     "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
 }
@@ -85,6 +102,7 @@ class GridConfig:
     total_steps: int = 20_000
     eval_every: int = 5_000
     eval_episodes: int = 10
+    last_evals: int = 2
     max_episode_steps: int | None = None
     modip: tuple[str, ...] = ()
     rlpd: tuple[str, ...] = ()
@@ -101,9 +119,12 @@ class GridConfig:
             raise ValueError("seeds is empty")
         counts = {"total_steps": self.total_steps, "eval_every": self.eval_every}
         counts.update(eval_episodes=self.eval_episodes, max_episode_steps=self.max_episode_steps)
+        counts.update(last_evals=self.last_evals)
         for name, value in {**counts, **{f"seed {s!r}": s for s in self.seeds}}.items():
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
+        if self.last_evals < 1:
+            raise ValueError(f"last_evals must be at least 1, got {self.last_evals}")
 
     def run_dir(self, method: str, seed: int) -> Path:
         return Path(self.grid_dir) / f"{method}-s{seed}"
@@ -235,9 +256,12 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 
 
 def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
-    """``(finals, curves, missing)`` over the finished runs: per label the final metric of each
-    seed, per label ``{env_steps: [metric per seed]}``; ``missing`` names unfinished runs."""
+    """``(rows, curves, missing)`` over the finished runs: per label the final metric of each
+    seed, the mean of its last ``last_evals`` online evaluations (one evaluation of 10 episodes
+    swings widely: README, "What the DP-alone number measures") and the wall time; per label
+    ``{env_steps: [metric per seed]}``; ``missing`` names unfinished runs."""
     finals: dict[str, list[float]] = {}
+    lasts: dict[str, list[float]] = {}
     curves: dict[str, dict[int, list[float]]] = {}
     wall: dict[str, list[float]] = {}
     missing = []
@@ -251,28 +275,36 @@ def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
                 finals.setdefault(BC_LABEL, []).append(results["bc"]["metric"])
             for label, key in METHODS[method].curves:
                 finals.setdefault(label, []).append(results["history"][-1][key])
+                online = [e[key] for e in results["history"] if e["env_steps"] > 0 and key in e]
+                lasts.setdefault(label, []).append(float(np.mean(online[-cfg.last_evals :])))
                 wall.setdefault(label, []).append(results["wall_time_s"])
                 points = curves.setdefault(label, {})
                 for entry in results["history"]:
                     if key in entry:
                         points.setdefault(entry["env_steps"], []).append(entry[key])
-    return {"finals": finals, "wall_time_s": wall}, curves, missing
+    return {"finals": finals, "last_evals": lasts, "wall_time_s": wall}, curves, missing
 
 
 def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) -> Path:
-    """``table.md``: mean ± sample std over seeds of each method's final metric."""
+    """``table.md``: mean ± sample std over seeds of each method's final metric and of its
+    per-seed mean over the last ``last_evals`` evaluations."""
     lines = [
         f"{cfg.task} on `{cfg.dataset}`, {cfg.total_steps} online env steps, "
         f"{cfg.eval_episodes} evaluation episodes per seed",
         "",
-        f"| method | final {metric} (mean ± std) | seeds | wall time per run (min) |",
-        "|---|---|---|---|",
+        f"| method | final {metric} (mean ± std) | mean of the last {cfg.last_evals} "
+        "evaluations (mean ± std) | seeds | wall time per run (min) |",
+        "|---|---|---|---|---|",
     ]
+
+    def cell(values: list[float] | None) -> str:
+        return "—" if not values else "{:.3f} ± {:.3f}".format(*_mean_std(values))
+
     for label, values in rows["finals"].items():
-        mean, std = _mean_std(values)
         wall = rows["wall_time_s"].get(label)
         wall_text = f"{np.mean(wall) / 60:.1f}" if wall else "—"
-        lines.append(f"| {label} | {mean:.3f} ± {std:.3f} | {len(values)} | {wall_text} |")
+        last = cell(rows["last_evals"].get(label))
+        lines.append(f"| {label} | {cell(values)} | {last} | {len(values)} | {wall_text} |")
     if missing:
         lines += ["", f"Not finished (left out): {', '.join(missing)}"]
     path = Path(cfg.grid_dir) / "table.md"

@@ -188,13 +188,21 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
     table = (tmp_path / "grid" / "table.md").read_text()
     labels = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
     expected = [compare.BC_LABEL, "MODIP (planner)", "MODIP (policy only)"]
+    expected += ["BC continued (policy only)", "MODIP, no distillation (planner)"]
     assert labels[1:] == expected + ["MLP prior (planner)", "RLPD"]
+    # Two online evaluations (20, 40): the second read-out is their mean, the first the last.
+    curves = json.loads((tmp_path / "grid" / "modip-s0" / "results.json").read_text())["history"]
+    row = next(line for line in table.splitlines() if line.startswith("| MODIP (planner)"))
+    final, last = row.split("|")[2:4]
+    assert float(final.split("±")[0]) == pytest.approx(curves[-1]["planner"], abs=1e-3)
+    mean = (curves[-1]["planner"] + curves[-2]["planner"]) / 2
+    assert float(last.split("±")[0]) == pytest.approx(mean, abs=1e-3)
     assert (tmp_path / "grid" / "hopper.png").stat().st_size > 0
     summary = json.loads((tmp_path / "grid" / "summary.json").read_text())
     assert all(len(v) == 1 for v in summary["finals"].values())
     # A rerun skips every finished run; report mode only redraws.
     runs = sorted(p.name for p in (tmp_path / "grid").iterdir() if p.is_dir())
-    assert runs == ["modip-s0", "prior_mlp-s0", "rlpd-s0"]
+    assert runs == ["bc_continued-s0", "modip-s0", "prior_mlp-s0", "rlpd-s0"]
     mtimes = {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
     assert compare.main([f"grid={path}"]) == 0
     assert compare.main([f"grid={path}", "mode=report", "seeds=[0,1]"]) == 1  # s1 missing

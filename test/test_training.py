@@ -166,6 +166,7 @@ def test_config_replace():
         ("prior_mlp", lambda c: c.policy.kind == "gaussian"),
         ("no_offline_pretrain", lambda c: not c.offline.pretrain),
         ("policy_coupled_targets", lambda c: c.loss.policy_coupled_targets),
+        ("bc_continued", lambda c: c.online.policy_target == "offline"),
     ],
 )
 def test_ablation_groups(ablation, check):
@@ -485,7 +486,14 @@ def test_compiled_bfloat16_planner_follows_training(minari_root, tmp_path):
 
 @pytest.mark.parametrize(
     "ablation",
-    ["policy_only", "terminal_q", "prior_mlp", "no_offline_pretrain", "policy_coupled_targets"],
+    [
+        "policy_only",
+        "terminal_q",
+        "prior_mlp",
+        "no_offline_pretrain",
+        "policy_coupled_targets",
+        "bc_continued",
+    ],
 )
 def test_every_ablation_runs(minari_root, tmp_path, ablation):
     cfg = hopper_cfg(
@@ -499,6 +507,34 @@ def test_every_ablation_runs(minari_root, tmp_path, ablation):
     results = MODIPTrainer(cfg).train()
     assert results["ablation"] == ablation and results["env_steps"] == 20
     assert results["updates"] == 10  # updates_per_step 0.5 of the smoke preset
+
+
+def test_bc_continued_clones_offline_data_only(minari_root, tmp_path):
+    """``ablation=bc_continued``: online, the DP's step is Eq. (4) on offline-only batches (no
+    regulariser), while the model step reads the beta-mixed batch with online rows."""
+    cfg = hopper_cfg(minari_root, tmp_path, "ablation=bc_continued", "online.reg_targets=stored")
+    trainer = MODIPTrainer(cfg)
+    trainer.train()
+    assert "bc_action_chunk" not in trainer.buffer.step_keys  # no Eq. (5) targets drawn
+    seen = []
+    policy_update, model_update = trainer._policy_update, trainer._model_update
+
+    def record_policy(batch, loss_module):
+        seen.append(("policy", bool(batch.get("is_online").any()), loss_module))
+        return policy_update(batch, loss_module)
+
+    def record_model(batch):
+        seen.append(("model", bool(batch.get("is_online").any()), None))
+        return model_update(batch)
+
+    trainer._policy_update, trainer._model_update = record_policy, record_model
+    before = [p.detach().clone() for p in trainer.agent.actor.parameters()]
+    metrics = trainer._online_update()
+    assert [(part, online) for part, online, _ in seen] == [("model", True), ("policy", False)]
+    assert seen[1][2] is trainer.bc_loss and trainer.bc_loss.reg_policy is None
+    assert "loss_diffusion_reg" not in metrics and "lambda" not in metrics
+    after = list(trainer.agent.actor.parameters())
+    assert any(not torch.equal(b, a) for b, a in zip(before, after))  # the DP still trains
 
 
 def test_resume_continues_to_the_same_final_step(minari_root, tmp_path):

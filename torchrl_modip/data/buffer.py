@@ -259,6 +259,10 @@ class OfflineOnlineBuffer:
         ]
         return parts[0] if len(parts) == 1 else torch.cat(parts, 0)
 
+    def sample_offline(self) -> TensorDictBase:
+        """Draws ``[batch_size, slice_len]`` offline sequences only, whatever ``beta``."""
+        return self._draw(self._offline, self.batch_size, False)
+
     def _draw(self, buffer: ReplayBuffer, count: int, is_online: bool) -> TensorDictBase:
         data = buffer.sample(count * self.slice_len).reshape(count, self.slice_len)
         data.set("is_online", torch.full((count, self.slice_len, 1), is_online))

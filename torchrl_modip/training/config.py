@@ -249,6 +249,12 @@ class OnlineConfig:
     when fine-tuning starts and for each online step when it is stored; the frozen policy's
     samples for a state never change in distribution, and updates skip the sampling (1.28–1.31×
     faster updates, ``benchmarks/update.py``). Fixed when a run starts: a resumed run keeps it.
+
+    ``policy_target``: what the DP learns from during the online stage. ``planner`` (the
+    method): Eq. (5), the planner's chunks on ``beta(t)``-mixed batches with the frozen-BC
+    regulariser. ``offline``: Eq. (4) on offline-only batches, as in the BC stage, while the
+    world model, critic and planner train and collect as usual (the ``bc_continued`` ablation:
+    BC trained as long, in the same pipeline, is the control MODIP's DP must beat).
     """
 
     total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
@@ -258,6 +264,7 @@ class OnlineConfig:
     ray_address: str | None = None
     updates_per_step: float = 1.0  # [TD-MPC2] gradient updates per env step
     reg_targets: Literal["fresh", "stored"] = "fresh"  # [ours]
+    policy_target: Literal["planner", "offline"] = "planner"  # [ours]
     online_capacity: int = 1_000_000  # [TD-MPC2] online buffer size
     log_every: int = 1000  # [ours] env steps between training-metric log lines
     checkpoint_every: int = 50_000  # [ours] env steps between checkpoints

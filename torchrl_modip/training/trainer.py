@@ -17,6 +17,8 @@ Stages, in order, each resumable from a checkpoint taken inside it:
    ``updates_per_step`` x batch-size updates follow on ``beta(t)``-mixed minibatches: the
    model loss, and the DP distillation of the planner's chunks with the frozen-BC regulariser
    weighted by ``lambda(t)`` (Eq. (5), App. C). Both schedules count online updates.
+   (``online.policy_target=offline``, the ``bc_continued`` control: the DP's step is Eq. (4)
+   on an offline-only batch instead.)
    Evaluation every ``eval.every`` env steps (policy alone and planner, deterministic, on their
    own env instance); checkpoints every ``online.checkpoint_every`` env steps.
 5. ``done``: final evaluation, ``results.json``, ``learning_curve.png``.
@@ -394,6 +396,8 @@ class MODIPTrainer:
     def _prepare_reg_targets(self) -> None:
         """``online.reg_targets=stored``: Eq. (5)'s ``a_reg`` for every offline step, drawn once
         from the frozen BC policy (again after a resume: the offline part is rebuilt)."""
+        if self.cfg.online.policy_target == "offline":
+            return  # Eq. (4) has no regulariser
         if self.cfg.online.reg_targets == "fresh":
             if self.buffer.online_holds(REG_TARGET_KEY):
                 raise ConfigError(
@@ -507,11 +511,14 @@ class MODIPTrainer:
         t = self.state.updates
         batch = self.buffer.sample(t).to(self.device)
         metrics = self._model_update(batch)
-        self.distill_loss.reg_coef = self.reg_schedule(t)
-        metrics.update(self._policy_update(batch, self.distill_loss))
+        if self.cfg.online.policy_target == "offline":  # the bc_continued control: Eq. (4)
+            metrics.update(self._bc_update(self.buffer.sample_offline().to(self.device)))
+        else:
+            self.distill_loss.reg_coef = self.reg_schedule(t)
+            metrics.update(self._policy_update(batch, self.distill_loss))
+            metrics["lambda"] = self.distill_loss.reg_coef
         self.agent.update_ema()
         metrics["beta"] = self.buffer.beta(t)
-        metrics["lambda"] = self.distill_loss.reg_coef
         metrics["online_fraction"] = batch.get("is_online")[:, 0].float().mean()
         self.state.updates += 1
         return metrics
