@@ -267,6 +267,10 @@ def train_behaviour(
     start = time.perf_counter()
     last_row = (counters.env_steps, counters.wall_time_s)
 
+    def save_mid_interval() -> None:  # after a signal: the next log row spans the resume
+        counters.wall_time_s = last_row[1] + time.perf_counter() - start
+        _save(run_dir, task, seed, agent, counters, (), result, buffer)
+
     def eval_and_save() -> EvalResult:
         nonlocal start, last_row
         result = evaluate(
@@ -312,13 +316,12 @@ def train_behaviour(
                     for _ in range(batch.numel()):
                         interval.add_update(agent.update(buffer.sample()))
                         counters.updates += 1
-                if counters.env_steps % eval_every == 0 or counters.env_steps >= total_steps:
+                evaluated = counters.env_steps % eval_every == 0
+                if evaluated or counters.env_steps >= total_steps:
                     result = eval_and_save()
-                elif stop.signum is not None:  # mid-interval: the next row spans the resume
-                    counters.wall_time_s = last_row[1] + time.perf_counter() - start
-                    _save(run_dir, task, seed, agent, counters, (), result, buffer)
-                if stop.signum is not None and counters.env_steps < total_steps:
-                    raise stop.stopped(f"env step {counters.env_steps}", run_dir / "last.pt")
+                if counters.env_steps < total_steps:
+                    where = f"env step {counters.env_steps}"
+                    stop.check(where, run_dir / "last.pt", None if evaluated else save_mid_interval)
     except RunStopped as stopped:
         print(stopped, file=sys.stderr)
         raise

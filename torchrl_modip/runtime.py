@@ -26,6 +26,7 @@ import ctypes.util
 import shutil
 import signal
 import threading
+from collections.abc import Callable
 
 import torch
 
@@ -134,10 +135,15 @@ class StopSignals:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
 
-    def stopped(self, where: str, checkpoint) -> RunStopped:
-        """The :class:`RunStopped` to raise after a signal, once ``checkpoint`` is written."""
+    def check(self, where: str, checkpoint, save: Callable[[], object] | None) -> None:
+        """At a loop boundary, after a signal: ``save()`` (``None``: ``checkpoint`` was just
+        written), then raise the :class:`RunStopped` naming ``where`` and ``checkpoint``."""
+        if self.signum is None:
+            return
+        if save is not None:
+            save()
         name = signal.Signals(self.signum).name
-        return RunStopped(
+        raise RunStopped(
             f"stopped by {name} at {where}: checkpoint {checkpoint}; resume=true continues",
             128 + self.signum,
         )

@@ -439,6 +439,10 @@ def train_rlpd(
         }
         save_checkpoint(checkpoint, last)
 
+    def save_mid_interval() -> None:  # after a signal: the next log row spans the resume
+        counters.wall_time_s = last_row[1] + time.perf_counter() - start
+        save()
+
     def eval_and_save() -> dict:
         nonlocal start, last_row
         eval_start = time.perf_counter()
@@ -491,13 +495,12 @@ def train_rlpd(
                     batches = sample_symmetric(offline, online, cfg.utd, cfg.batch_size)
                     interval.add_update(agent.update(batches))
                     counters.updates += cfg.utd
-                if counters.env_steps % eval_every == 0 or counters.env_steps >= total_steps:
+                evaluated = counters.env_steps % eval_every == 0
+                if evaluated or counters.env_steps >= total_steps:
                     results = eval_and_save()
-                elif stop.signum is not None:  # mid-interval: the next row spans the resume
-                    counters.wall_time_s = last_row[1] + time.perf_counter() - start
-                    save()
-                if stop.signum is not None and counters.env_steps < total_steps:
-                    raise stop.stopped(f"env step {counters.env_steps}", last)
+                if counters.env_steps < total_steps:
+                    where = f"env step {counters.env_steps}"
+                    stop.check(where, last, None if evaluated else save_mid_interval)
     except RunStopped as stopped:
         print(stopped, file=sys.stderr)
         raise

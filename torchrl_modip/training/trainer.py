@@ -264,13 +264,13 @@ class MODIPTrainer:
         """At a step boundary: after SIGTERM/SIGINT, checkpoint (unless just ``saved``) and stop."""
         if self._stop.signum is None:
             return
-        path = self.run_dir / CHECKPOINT if saved else self.save()
-        where = f"stage {self.state.stage}, " + (
-            f"env step {self.state.env_steps}"
-            if self.state.stage == "online"
-            else f"update {self.state.stage_step}"
+        state = self.state
+        where = f"stage {state.stage}, " + (
+            f"env step {state.env_steps}"
+            if state.stage == "online"
+            else f"update {state.stage_step}"
         )
-        raise self._stop.stopped(where, path)
+        self._stop.check(where, self.run_dir / CHECKPOINT, None if saved else self.save)
 
     def _record(self, logs: dict[str, list], metrics: dict) -> None:
         """Keep an update's metrics for the next log line and count a skipped update."""
