@@ -228,3 +228,12 @@ def test_shipped_grids_compose(path):
     assert cfg.online.total_steps == grid.total_steps and cfg.eval.every == grid.eval_every
     assert cfg.ablation == "prior_mlp" and cfg.recipe == "competent"
     assert cfg.schedule.beta_steps == round(grid.total_steps * cfg.online.updates_per_step)
+    argv = compare.command(grid, "bc_continued", 1)[2:]
+    control = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
+    assert control.online.policy_target == "offline"
+    # The control differs from MODIP's own run in what the DP learns from online, nothing else.
+    argv = compare.command(grid, "modip", 1)[2:]
+    modip = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
+    differ = {k for k, v in control.to_dict().items() if modip.to_dict()[k] != v}
+    assert differ == {"ablation", "online", "run_dir"}
+    assert control.replace(**{"online.policy_target": "planner"}).online == modip.online
