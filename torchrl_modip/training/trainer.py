@@ -264,11 +264,10 @@ class MODIPTrainer:
         """At a step boundary: after SIGTERM/SIGINT, checkpoint (unless just ``saved``) and stop."""
         if self._stop.signum is None:
             return
-        state = self.state
-        where = f"stage {state.stage}, " + (
-            f"env step {state.env_steps}"
-            if state.stage == "online"
-            else f"update {state.stage_step}"
+        where = f"stage {self.state.stage}, " + (
+            f"env step {self.state.env_steps}"
+            if self.state.stage == "online"
+            else f"update {self.state.stage_step}"
         )
         self._stop.check(where, self.run_dir / CHECKPOINT, None if saved else self.save)
 
