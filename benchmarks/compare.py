@@ -27,7 +27,9 @@ What it does: each (method, seed) is one subprocess with its own run directory
   MODIP planner and the fine-tuned DP alone;
 - ``bc_continued`` is the same with ``ablation=bc_continued``: the DP keeps behaviour-cloning
   the offline data for as many updates as MODIP distils, the control the DP alone must beat;
-  it is reported by its DP alone and by its planner (MODIP without distillation);
+  it is reported by its DP alone and by its planner (MODIP without distillation). It starts
+  from the ``modip`` run's model stage of the same seed (``init_from``) when that exists, so
+  both share one pretraining (and the same BC);
 - ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP prior, paper
   Table 2), reported by its planner;
 - ``rlpd`` is ``python -m torchrl_modip.baselines.rlpd``.
@@ -58,6 +60,7 @@ import numpy as np
 import yaml
 
 from torchrl_modip.baselines.rlpd import default_task
+from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT
 
 ROOT = Path(__file__).resolve().parent.parent
 MODIP_SCRIPT = ROOT / "examples" / "modip_d4rl.py"
@@ -65,12 +68,14 @@ MODIP_SCRIPT = ROOT / "examples" / "modip_d4rl.py"
 
 @dataclass(frozen=True)
 class Method:
-    """How a method runs (``entry``: ``modip`` or ``rlpd``, MODIP's ``ablation``) and which of
-    its ``results.json`` history keys are reported, under which label."""
+    """How a method runs (``entry``: ``modip`` or ``rlpd``, MODIP's ``ablation``), which of
+    its ``results.json`` history keys are reported, under which label, and which method's run
+    of the same seed it starts from, after that run's model stage (``init_from``)."""
 
     entry: str
     ablation: str | None
     curves: tuple[tuple[str, str], ...]
+    pretrained_by: str | None = None
 
 
 METHODS = {
@@ -82,6 +87,7 @@ METHODS = {
         "modip",
         "bc_continued",
         (("BC continued (policy only)", "policy"), ("MODIP, no distillation (planner)", "planner")),
+        pretrained_by="modip",  # the same world model, critic and BC start as MODIP's run
     ),
     "prior_mlp": Method("modip", "prior_mlp", (("MLP prior (planner)", "planner"),)),
     "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
@@ -196,7 +202,11 @@ def command(cfg: GridConfig, method: str, seed: int) -> list[str]:
         ]
     root = [f"task.dataset_root={cfg.dataset_root}"] if cfg.dataset_root else []
     # MODIP refuses resume=true without a checkpoint; with one it keeps the checkpoint's config.
-    resume = (run_dir / "checkpoints" / "last.pt").is_file()
+    resume = (run_dir / CHECKPOINT).is_file()
+    init = []
+    if spec.pretrained_by and not resume:
+        shared = cfg.run_dir(spec.pretrained_by, seed) / PRETRAINED_CHECKPOINT
+        init = [f"init_from={shared}"] if shared.is_file() else []
     return [
         sys.executable,
         str(MODIP_SCRIPT),
@@ -215,6 +225,7 @@ def command(cfg: GridConfig, method: str, seed: int) -> list[str]:
         f"eval.episodes={cfg.eval_episodes}",
         "progress=false",
         *cfg.modip,
+        *init,
         f"resume={str(resume).lower()}",
     ]
 

@@ -168,7 +168,8 @@ def test_failed_write_keeps_previous_checkpoint(minari_root, tmp_path, monkeypat
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error: cannot write checkpoint") and "No space" in err[-1]
     ckpts = trainer.run_dir / "checkpoints"
-    assert sorted(p.name for p in ckpts.iterdir()) == ["last.pt", "previous.pt"]
+    kept = ["last.pt", "pretrained_model.pt", "previous.pt"]  # the model stage's end: init_from
+    assert sorted(p.name for p in ckpts.iterdir()) == kept
     assert load_checkpoint(ckpts / "last.pt")["state"]["stage"] == "online"
 
 

@@ -4,6 +4,7 @@ flags and sweeps, and the inputs it refuses before any work (issues 12.2, 12.3, 
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -73,11 +74,12 @@ def test_hydra_help_and_cfg_job(capsys):
         (["-m", "seed=0,1", "foo=1"], "Could not override 'foo'"),
         (["-m", "planner.num_samples=16,abc"], "planner.num_samples: expected an integer"),
         (["--multirun", "task=hopper,nope"], "Could not find 'task/nope'"),
+        (["-m", "seed=0,1", "init_from=none.pt"], "init_from: .*none.pt"),
     ],
 )
 def test_sweep_checks_every_job_before_the_first_runs(args, expected, tmp_path, capsys):
     assert train.main([*args, f"runs_root={tmp_path}"]) == 2
-    assert expected in one_error_line(capsys)
+    assert re.search(expected, one_error_line(capsys))
     assert not any(tmp_path.iterdir())
 
 

@@ -549,6 +549,42 @@ def test_resume_continues_to_the_same_final_step(minari_root, tmp_path):
     assert first["state"]["updates"] == resumed.state.updates
 
 
+def test_init_from_shares_the_model_stage(minari_root, tmp_path):
+    """A run started from another run's ``pretrained_model.pt`` with the same settings is that
+    run (same losses, evaluations and updates); one with a later-stage change (more BC steps,
+    no regulariser) starts from the same networks; a change to the pretraining is refused."""
+    first = hopper_cfg(minari_root, tmp_path, "run_dir=" + str(tmp_path / "first"))
+    done = MODIPTrainer(first).train()
+    pretrained = tmp_path / "first" / "checkpoints" / "pretrained_model.pt"
+    ckpt = load_checkpoint(pretrained)
+    assert (ckpt["state"]["stage"], ckpt["state"]["stage_step"]) == ("bc", 0)
+    assert ckpt["state"]["timings"]["model_pretrain_s"] > 0
+
+    same = first.replace(run_dir=str(tmp_path / "same"), init_from=str(pretrained))
+    again = MODIPTrainer(same).train()
+    assert again["history"] == done["history"]
+    assert not (tmp_path / "same" / "checkpoints" / "pretrained_model.pt").exists()
+    assert yaml.safe_load((tmp_path / "same" / "config.yaml").read_text())["init_from"] == str(
+        pretrained
+    )
+
+    variant = same.replace(
+        run_dir=str(tmp_path / "variant"), **{"offline.bc_steps": 20, "schedule.lambda0": 0.0}
+    )
+    trainer = MODIPTrainer(variant)
+    start = load_agent(pretrained)[0].world_model.state_dict()
+    for key, value in trainer.agent.world_model.state_dict().items():
+        assert torch.equal(value, start[key]), key
+    assert trainer.train()["history"][0]["policy"] != done["history"][0]["policy"]
+
+    with pytest.raises(ConfigError, match=r"model\.latent_dim \(20 -> 24\)"):
+        MODIPTrainer(same.replace(run_dir=str(tmp_path / "bad"), **{"model.latent_dim": 24}))
+    with pytest.raises(ConfigError, match="not the end of a model stage"):
+        MODIPTrainer(same.replace(init_from=str(tmp_path / "first" / "checkpoints" / "last.pt")))
+    with pytest.raises(ConfigError, match="init_from: .*pretrained_model.pt"):
+        MODIPTrainer(same.replace(init_from=str(tmp_path / "missing.pt")))
+
+
 def test_stored_regulariser_targets(minari_root, tmp_path):
     """``online.reg_targets=stored``: every offline and online step carries a chunk drawn from
     the frozen BC policy, the updates use it without sampling that policy, a resumed run

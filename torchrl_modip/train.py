@@ -56,6 +56,7 @@ from torchrl_modip.training import (
 )
 from torchrl_modip.training.checkpoint import load_checkpoint_or_previous
 from torchrl_modip.training.outputs import CHECKPOINT, PREVIOUS_CHECKPOINT, resolve_run_dir
+from torchrl_modip.training.trainer import load_pretrained
 
 CONFIG_MODULE = "torchrl_modip.configs"
 # Keys a resumed run may change: how long it runs, how it is evaluated, logged and checkpointed,
@@ -187,6 +188,8 @@ def prepare(data: dict, overrides: Sequence[str]) -> TrainConfig:
     device, what a resume may change)."""
     cfg = resume_config(data, overrides) if data["resume"] is True else TrainConfig.from_dict(data)
     check_device(cfg.device)
+    if cfg.init_from and not cfg.resume:
+        load_pretrained(cfg)  # refused here, before any job of a sweep trains
     return cfg
 
 

@@ -28,7 +28,7 @@ class CheckpointError(ValueError):
     version); the message is one line naming the file."""
 
 
-def _keep_as(src: Path, dst: Path) -> None:
+def keep_copy(src: Path, dst: Path) -> None:
     """Atomically make ``dst`` a copy of ``src`` (a hard link where the filesystem has them)."""
     tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
     try:
@@ -56,7 +56,7 @@ def save_checkpoint(
             f.flush()
             os.fsync(f.fileno())
         if previous is not None and path.is_file():
-            _keep_as(path, Path(previous))
+            keep_copy(path, Path(previous))
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -113,7 +113,7 @@ def load_checkpoint_or_previous(path: Path, previous: Path) -> tuple[dict, str |
             raise
         ckpt = load_checkpoint(previous)
         os.replace(path, path.with_name(f"{path.name}.corrupt"))
-        _keep_as(previous, path)
+        keep_copy(previous, path)
         return ckpt, f"{err}; resuming from the previous checkpoint {previous} instead"
 
 

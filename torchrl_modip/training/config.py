@@ -302,6 +302,9 @@ class TrainConfig:
     runs_root: str = "runs"  # runs go to <runs_root>/<task>-<preset>-<ablation>-s<seed>/<time>
     run_dir: str | None = None  # explicit run directory (also: which run resume=true continues)
     resume: bool = False  # continue the latest (or run_dir's) run from its last checkpoint
+    # Start after another run's model stage (its checkpoints/pretrained_model.pt): variants that
+    # differ only after it (BC steps, schedules, planner, online, eval) share one pretraining.
+    init_from: str | None = None
     progress: bool = True  # tqdm progress bars
 
     @classmethod

@@ -33,6 +33,8 @@ from torchrl_modip.training.config import ConfigError, TrainConfig
 
 CHECKPOINT = Path("checkpoints") / "last.pt"
 PREVIOUS_CHECKPOINT = Path("checkpoints") / "previous.pt"
+# The checkpoint at the end of the model stage, kept for init_from (variants share pretraining).
+PRETRAINED_CHECKPOINT = Path("checkpoints") / "pretrained_model.pt"
 
 
 def run_group(cfg: TrainConfig) -> Path:

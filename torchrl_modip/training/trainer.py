@@ -63,6 +63,9 @@ from torchrl_modip.objectives import DiffusionBCLoss
 from torchrl_modip.runtime import RunStopped, StopSignals, resolve_precision
 from torchrl_modip.training.checkpoint import (
     CHECKPOINT_VERSION,
+    CheckpointError,
+    keep_copy,
+    load_checkpoint,
     load_checkpoint_or_previous,
     rng_state,
     save_checkpoint,
@@ -75,6 +78,7 @@ from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFS
 from torchrl_modip.training.factories import Factories
 from torchrl_modip.training.outputs import (
     CHECKPOINT,
+    PRETRAINED_CHECKPOINT,
     PREVIOUS_CHECKPOINT,
     check_writable,
     make_logger,
@@ -88,6 +92,28 @@ from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 from torchrl_modip.training.timing import Timer, due
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
+# What a run started from another run's model stage (init_from) may set differently: these act
+# only after that stage. Any other difference would contradict the networks it loads.
+AFTER_MODEL_STAGE = (
+    "offline.bc_steps",
+    "offline.log_every",
+    "offline.checkpoint_every",
+    "policy.ema_decay",
+    "planner",
+    "schedule",
+    "online",
+    "eval",
+    "task.dataset_root",
+    "preset",
+    "recipe",
+    "ablation",
+    "logger",
+    "progress",
+    "runs_root",
+    "run_dir",
+    "resume",
+    "init_from",
+)
 # Eq. (5)'s a_reg stored with each step (online.reg_targets=stored); DiffusionBCLoss's reg_chunk
 REG_TARGET_KEY = DiffusionBCLoss.default_keys.reg_chunk
 _BC_COND_KEY = "bc_" + POLICY_COND_KEY  # the frozen BC policy's condition in an update
@@ -157,6 +183,8 @@ class MODIPTrainer:
             )
             if note:
                 print(f"resume: {note}", file=sys.stderr)
+        elif cfg.init_from:
+            ckpt = load_pretrained(cfg)
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         torch.manual_seed(cfg.seed)
@@ -196,8 +224,9 @@ class MODIPTrainer:
             self._load(ckpt)
             if self.state.stage == "done" and self.state.env_steps < cfg.online.total_steps:
                 self.state.stage = "online"  # a finished run extended by a larger budget
+        if cfg.resume:
             self.logger = make_logger(cfg, self.run_dir, ckpt.get("logger"))
-        else:
+        else:  # a new run, also one that starts from another run's model stage
             self.run_dir.mkdir(parents=True, exist_ok=True)
             write_config(cfg, self.run_dir)
             self.logger = make_logger(cfg, self.run_dir)
@@ -224,6 +253,8 @@ class MODIPTrainer:
                     self.state.stage = STAGES[STAGES.index(self.state.stage) + 1]
                     self.state.stage_step = 0
                     self.save()
+                    if self.state.stage == "bc":  # the model stage's end, for init_from
+                        keep_copy(self.run_dir / CHECKPOINT, self.run_dir / PRETRAINED_CHECKPOINT)
                     self._stop_if_signalled(saved=True)
             return self._finish()
         except RunStopped as stop:
@@ -657,6 +688,46 @@ def _mean(logs: dict[str, list]) -> dict[str, float]:
         for key, values in logs.items()
         if values
     }
+
+
+def load_pretrained(cfg: TrainConfig) -> dict:
+    """The checkpoint ``cfg.init_from`` names, checked to be taken at the end of a model stage
+    with the settings ``cfg`` has outside :data:`AFTER_MODEL_STAGE`; else one ConfigError."""
+    path = Path(cfg.init_from)
+    hint = f"point init_from at a run's {PRETRAINED_CHECKPOINT} (written when its model stage ends)"
+    try:
+        ckpt = load_checkpoint(path)
+    except (FileNotFoundError, CheckpointError) as err:
+        raise ConfigError(f"init_from: {err}; {hint}") from err
+    state = ckpt.get("state", {})
+    if (state.get("stage"), state.get("stage_step")) != ("bc", 0):
+        where = f"stage {state.get('stage')}, update {state.get('stage_step')}"
+        raise ConfigError(f"init_from: {path} is not the end of a model stage ({where}); {hint}")
+    saved = _flat(TrainConfig.from_checkpoint(ckpt["config"]).to_dict())
+    new = _flat(cfg.to_dict())
+    changed = [
+        f"{key} ({saved.get(key)!r} -> {new.get(key)!r})"
+        for key in sorted(saved.keys() | new.keys())
+        if saved.get(key) != new.get(key)
+        and not any(key == k or key.startswith(f"{k}.") for k in AFTER_MODEL_STAGE)
+    ]
+    if changed:
+        raise ConfigError(
+            f"init_from: {path} was pretrained with other settings: {', '.join(changed)}; "
+            f"a run started from it may change only {', '.join(AFTER_MODEL_STAGE)}"
+        )
+    return ckpt
+
+
+def _flat(data: dict, prefix: str = "") -> dict:
+    """A nested config dict as ``{"a.b": value}``."""
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
 
 
 def train(cfg: TrainConfig, **kwargs) -> dict:
