@@ -55,6 +55,7 @@ from torchrl_modip.training import (
     ensure_task_dataset,
 )
 from torchrl_modip.training.checkpoint import load_checkpoint_or_previous
+from torchrl_modip.training.config import key_within
 from torchrl_modip.training.outputs import CHECKPOINT, PREVIOUS_CHECKPOINT, resolve_run_dir
 from torchrl_modip.training.trainer import load_pretrained
 
@@ -171,7 +172,7 @@ def resume_config(data: dict, overrides: Sequence[str]) -> TrainConfig:
         key = GROUP_KEYS.get(key, key)
         if key in RUN_SELECTORS or key.startswith("hydra") or _get(data, key) == _get(old, key):
             continue
-        if any(key == safe or key.startswith(f"{safe}.") for safe in SAFE_ON_RESUME):
+        if key_within(key, SAFE_ON_RESUME):
             changes[key] = _get(data, key)
         else:
             refused.append(f"{key} ({_get(old, key)} -> {_get(data, key)})")

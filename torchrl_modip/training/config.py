@@ -23,6 +23,7 @@ import dataclasses
 import inspect
 import types
 import typing
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -345,6 +346,12 @@ class TrainConfig:
                 raise ConfigError(f"{dotted}: unknown key")
             node[leaf] = value
         return TrainConfig.from_dict(data)
+
+
+def key_within(key: str, prefixes: Sequence[str]) -> bool:
+    """Whether the dotted config ``key`` is one of ``prefixes`` or inside one of those sections
+    (``"eval.every"`` is within ``("eval",)``)."""
+    return any(key == p or key.startswith(f"{p}.") for p in prefixes)
 
 
 def _upgrade(data: Any) -> Any:

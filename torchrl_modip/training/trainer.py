@@ -72,7 +72,7 @@ from torchrl_modip.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_modip.training.collection import OnlineCollector
-from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig
+from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig, key_within
 from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
 from torchrl_modip.training.factories import Factories
@@ -708,8 +708,7 @@ def load_pretrained(cfg: TrainConfig) -> dict:
     changed = [
         f"{key} ({saved.get(key)!r} -> {new.get(key)!r})"
         for key in sorted(saved.keys() | new.keys())
-        if saved.get(key) != new.get(key)
-        and not any(key == k or key.startswith(f"{k}.") for k in AFTER_MODEL_STAGE)
+        if saved.get(key) != new.get(key) and not key_within(key, AFTER_MODEL_STAGE)
     ]
     if changed:
         raise ConfigError(
