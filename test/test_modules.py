@@ -201,8 +201,11 @@ def test_actor_interface(factory, kwargs):
     assert actor.spec["action_chunk"].is_in(out["action_chunk"][0])
     assert out["action_chunk"].abs().max() <= 1.0
     assert actor(TensorDict(observation=torch.randn(OBS)))["action_chunk"].shape == (4, ACT)
-    with set_interaction_type(InteractionType.DETERMINISTIC):
-        d1, d2 = actor(td.clone()), actor(td.clone())
+    with set_interaction_type(InteractionType.DETERMINISTIC):  # repeatable under one seed
+        torch.manual_seed(5)
+        d1 = actor(td.clone())
+        torch.manual_seed(5)
+        d2 = actor(td.clone())
     torch.testing.assert_close(d1["action_chunk"], d2["action_chunk"])
     with set_interaction_type(InteractionType.RANDOM):
         r1, r2 = actor(td.clone()), actor(td.clone())
@@ -236,6 +239,29 @@ def _fit(policy, steps=600):
         loss.backward()
         opt.step()
     return policy.sample_chunks(torch.ones(1, 1), 2000).flatten()
+
+
+def test_diffusion_deterministic_readout_is_a_draw_from_the_policy():
+    """The evaluation's readout of a DP is a sample (seeded by the caller), not one fixed noise
+    vector (a different deterministic policy per vector) nor the noise-free chain."""
+    torch.manual_seed(0)
+    dp = DiffusionChunkPolicy(1, 1, chunk=1, hidden=64, blocks=2, emb_dim=16, dropout=0.0)
+    opt = torch.optim.Adam(dp.parameters(), lr=3e-3)
+    for _ in range(600):
+        loss = dp.bc_loss(torch.ones(256, 1), 0.4 + 0.2 * torch.randn(256, 1, 1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    reads = []
+    for seed in range(300):
+        torch.manual_seed(seed)
+        reads.append(dp.deterministic_chunks(torch.ones(1)).item())
+    reads = torch.tensor(reads)
+    # the data's N(0.4, 0.2²); 5 DDPM steps draw it narrower (0.12), a fixed noise vector gives 0
+    assert abs(reads.mean() - 0.4) < 0.06 and 0.08 < reads.std() < 0.3
+    torch.manual_seed(7)
+    again = dp.deterministic_chunks(torch.ones(1))
+    assert again.item() == reads[7].item()
 
 
 def test_diffusion_covers_both_modes_gaussian_collapses():

@@ -349,7 +349,8 @@ def test_bc_policy_is_frozen_whole(minari_root, tmp_path):
 
     def freeze_and_record():
         freeze()
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.random.fork_rng():
+            torch.manual_seed(3)  # the DP's readout is a seeded sample
             frozen["actions"] = agent.policy(bc=True)(TensorDict(observation=obs))["action_chunk"]
         frozen["encoder"] = [p.detach().clone() for p in agent.world_model.encoder.parameters()]
 
@@ -357,7 +358,8 @@ def test_bc_policy_is_frozen_whole(minari_root, tmp_path):
     results = trainer.train()
     encoder = list(agent.world_model.encoder.parameters())
     assert any(not torch.equal(p, q) for p, q in zip(encoder, frozen["encoder"]))
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.random.fork_rng():
+        torch.manual_seed(3)
         actions = agent.policy(bc=True)(TensorDict(observation=obs))["action_chunk"]
     assert torch.equal(actions, frozen["actions"])
 

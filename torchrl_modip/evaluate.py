@@ -4,14 +4,14 @@
         [seed=0] [device=cpu] [max_steps=<task's>] [ema=true] [planner.<setting>=<value> ...]
 
 ``mode=planner`` (default) acts with the DP-guided planner, ``policy`` with the fine-tuned
-diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all deterministic, on the
-checkpoint's task (its env settings from the saved config). With ``policy.ema_decay > 0`` the
-DP acts (alone and as the planner's prior) with its EMA, as in the run; ``ema=false`` acts with
-its trained weights instead. ``planner.<setting>=<value>``
-replaces one of the saved planner settings (``PlannerConfig``), e.g.
-``planner.num_prior_samples=128 planner.terminal=none`` to see how the planner ranks its prior's
-candidates alone. Prints one JSON line: the mean return (dense tasks) or success rate (sparse
-tasks), the per-episode values and the planner settings replaced.
+diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all repeatable (torch is
+seeded per episode; the DP acts with a sample, it has no mode), on the checkpoint's task (its
+env settings from the saved config). With ``policy.ema_decay > 0`` the DP acts (alone and as
+the planner's prior) with its EMA, as in the run; ``ema=false`` acts with its trained weights
+instead. ``planner.<setting>=<value>`` replaces one of the saved planner settings
+(``PlannerConfig``), e.g. ``planner.num_prior_samples=128 planner.terminal=none`` to see how the
+planner ranks its prior's candidates alone. Prints one JSON line: the mean return (dense tasks)
+or success rate (sparse tasks), the per-episode values and the planner settings replaced.
 """
 
 from __future__ import annotations

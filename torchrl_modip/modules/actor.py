@@ -94,7 +94,8 @@ class ChunkPolicyDistribution(D.Distribution):
 
     ``sample()`` runs the policy's sampler (the reverse diffusion chain for the DP);
     ``deterministic_sample`` (also used for ``mode`` and ``mean``, which have no closed form for
-    a diffusion model) is the policy's repeatable ``deterministic_chunks``. There is no tractable
+    a diffusion model) is the policy's ``deterministic_chunks``: ``tanh(μ)`` for the Gaussian
+    policy, a sample for the DP (it has no mode). There is no tractable
     likelihood for a diffusion policy, so ``log_prob`` raises.
     """
 
@@ -184,7 +185,9 @@ def make_chunk_actor(
     Writes ``"action"`` ``[A]`` and ``"action_chunk"`` ``[H_π, A]``. The default interaction type
     is RANDOM (a fresh sample per call); under
     ``set_interaction_type(InteractionType.DETERMINISTIC)`` (or MODE/MEAN) it writes the policy's
-    repeatable ``deterministic_chunks``. ``spec`` defaults to ``[-1, 1]`` bounds on both keys.
+    ``deterministic_chunks`` (``tanh(μ)`` for the Gaussian policy, a sample from torch's global
+    RNG for the DP, repeatable under ``torch.manual_seed``). ``spec`` defaults to ``[-1, 1]``
+    bounds on both keys.
     """
     if spec is None:
         spec = Composite(
@@ -214,7 +217,7 @@ def make_diffusion_actor(
 ) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` over a new :class:`DiffusionChunkPolicy` (``policy_kwargs``:
     its ``chunk``, ``denoising_steps``, ``hidden``, ``blocks``, ``dropout``, ``emb_dim``,
-    ``deterministic_seed``, with its defaults)."""
+    with its defaults)."""
     policy = DiffusionChunkPolicy(cond_dim, action_dim, **policy_kwargs)
     return make_chunk_actor(policy, in_key=in_key, spec=spec)
 

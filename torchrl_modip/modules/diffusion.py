@@ -53,9 +53,13 @@ class DiffusionChunkPolicy(nn.Module):
     off): the module's train/eval flag is switched for the chain and restored afterwards, so
     sampling during training (planner proposals, regulariser targets) is safe.
 
-    :meth:`deterministic_chunks` is a sample drawn with a fresh generator seeded by
-    ``deterministic_seed``: repeatable for the same input, and still a draw from the learned
-    distribution (zero noise would land between the modes of a multimodal policy).
+    :meth:`deterministic_chunks` (the actor's DETERMINISTIC/MODE/MEAN readout, used by every
+    evaluation) is one sample drawn with torch's global RNG, as Diffusion Policy evaluates: a DP
+    has no mode, and any fixed noise is a different deterministic policy. On hopper-medium the
+    same DP scored 278.5 with one fixed noise draw where fresh samples scored 1,159.7, and the
+    noise-free chain from zero scored below sampling too (the 3k-update BC: 771.0 against
+    1,209.4; README "How the DP alone is read out"). The evaluation seeds torch per episode, so
+    its results repeat.
     """
 
     def __init__(
@@ -69,11 +73,10 @@ class DiffusionChunkPolicy(nn.Module):
         blocks: int = 3,
         dropout: float = 0.1,
         emb_dim: int = 256,
-        deterministic_seed: int = 0,
     ):
         super().__init__()
         self.cond_dim, self.action_dim, self.chunk = cond_dim, action_dim, chunk
-        self.denoising_steps, self.deterministic_seed = denoising_steps, deterministic_seed
+        self.denoising_steps = denoising_steps
         flat = chunk * action_dim
         # the latent's spread across states is a few hundredths: standardise it (docstring)
         self.cond_norm = nn.BatchNorm1d(cond_dim, affine=False)
@@ -155,6 +158,5 @@ class DiffusionChunkPolicy(nn.Module):
         return x.view(*batch, num_samples, self.chunk, self.action_dim)
 
     def deterministic_chunks(self, cond: Tensor) -> Tensor:
-        """One repeatable chunk per condition ``[..., H_π, A]`` (``deterministic_seed``)."""
-        gen = torch.Generator(device=cond.device).manual_seed(self.deterministic_seed)
-        return self.sample_chunks(cond, 1, generator=gen).squeeze(-3)
+        """One chunk per condition ``[..., H_π, A]``: a sample from the global RNG (docstring)."""
+        return self.sample_chunks(cond, 1).squeeze(-3)
