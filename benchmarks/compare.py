@@ -14,8 +14,8 @@ override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset
 ``total_steps``), ``eval_every``, ``eval_episodes``, ``last_evals`` (the table's second
 read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_episode_steps``
 (default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
-those entry points, e.g. ``[preset=quick]``, ``[utd=5]``), ``grid_dir`` and ``mode`` (``run``
-or ``report``).
+those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir`` and
+``mode`` (``run`` or ``report``).
 
 Why here and not in the package: it drives ``examples/modip_d4rl.py``, which is not installed
 with the library, and it is an experiment, not a part to compose.
@@ -110,8 +110,10 @@ class GridConfig:
     eval_episodes: int = 10
     last_evals: int = 2
     max_episode_steps: int | None = None
-    modip: tuple[str, ...] = ()
-    rlpd: tuple[str, ...] = ()
+    # MODIP and the MLP prior: the quick sizes, 20k model updates (the critic ranks the data's
+    # states after 20k, not after the preset's 3k; README "The comparison grid"), competent data.
+    modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
+    rlpd: tuple[str, ...] = ("utd=5",)
     grid_dir: str = "runs/compare"
     mode: str = "run"
 
