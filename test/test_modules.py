@@ -15,6 +15,7 @@ from torchrl_modip.modules import (
     LatentWorldModel,
     PolicyCondition,
     get_chunk_policy,
+    make_chunk_actor,
     make_diffusion_actor,
     make_gaussian_actor,
     make_policy_condition,
@@ -262,6 +263,18 @@ def test_diffusion_deterministic_readout_is_a_draw_from_the_policy():
     torch.manual_seed(7)
     again = dp.deterministic_chunks(torch.ones(1))
     assert again.item() == reads[7].item()
+    # The actor's DETERMINISTIC read-out is one sample: the same draw as RANDOM's, not a second
+    # chain (tensordict reads ``deterministic_sample`` twice).
+    actor, td = make_chunk_actor(dp, in_key="cond"), TensorDict(cond=torch.ones(3, 1))
+    calls = []
+    dp.denoiser.register_forward_hook(lambda *_: calls.append(1))
+    chunks = {}
+    for kind in (InteractionType.DETERMINISTIC, InteractionType.RANDOM):
+        torch.manual_seed(11)
+        with set_interaction_type(kind):
+            chunks[kind] = actor(td.clone())["action_chunk"]
+    assert len(calls) == 2 * dp.denoising_steps
+    torch.testing.assert_close(*chunks.values())
 
 
 def test_diffusion_covers_both_modes_gaussian_collapses():

@@ -9,6 +9,7 @@ the condition it reads from the latent (and, optionally, the observation).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -121,8 +122,10 @@ class ChunkPolicyDistribution(D.Distribution):
         )
         return self._split(chunks)
 
-    @property
+    @functools.cached_property
     def deterministic_sample(self) -> tuple[Tensor, Tensor]:
+        # cached: tensordict reads it twice (``hasattr``, then the value), and for the DP each
+        # read is a fresh sample, a second reverse chain and a second draw from the RNG
         return self._split(self.policy.deterministic_chunks(self.cond))
 
     @property
