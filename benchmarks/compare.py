@@ -287,6 +287,8 @@ def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
             if method == "modip":
                 finals.setdefault(BC_LABEL, []).append(results["bc"]["metric"])
             for label, key in METHODS[method].curves:
+                if key not in results["history"][-1]:  # a run with eval.modes leaving it out
+                    continue
                 finals.setdefault(label, []).append(results["history"][-1][key])
                 online = [e[key] for e in results["history"] if e["env_steps"] > 0 and key in e]
                 lasts.setdefault(label, []).append(float(np.mean(online[-cfg.last_evals :])))

@@ -214,13 +214,13 @@ def precision_check(world_model, candidate, states: int = 16, seeds: int = 3) ->
             torch.manual_seed(seed)
             plan = planner.plan(obs)[1]
             with torch.no_grad():
-                runs.append(reference._returns(z, plan.transpose(0, 1).contiguous()))
+                runs.append(reference.score_latents(z, plan.transpose(0, 1).contiguous()))
         return torch.stack(runs)
 
     fp32, other = scores(reference), scores(candidate)
     with torch.no_grad():
         random_plans = torch.rand(BUDGET["horizon"], states, ACT, generator=torch.Generator())
-        random_score = reference._returns(z, random_plans * 2 - 1)
+        random_score = reference.score_latents(z, random_plans * 2 - 1)
     return {
         "planned return, fp32 reference": fp32.mean().item(),
         "planned return, candidate": other.mean().item(),

@@ -216,6 +216,19 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
     assert mtimes == {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
 
 
+def test_report_leaves_out_modes_a_run_did_not_evaluate(tmp_path):
+    """A run made with ``eval.modes=[policy]`` has no planner entries: the report gives its
+    policy and BC rows and no planner row, instead of failing on the missing key."""
+    cfg = compare.GridConfig(seeds=(1,), methods=("modip",), total_steps=10, grid_dir=str(tmp_path))
+    history = [{"env_steps": 0, "policy": 5.0}, {"env_steps": 10, "policy": 7.0}]
+    results = {"bc": {"metric": 5.0}, "history": history, "wall_time_s": 60.0}
+    cfg.run_dir("modip", 1).mkdir(parents=True)
+    (cfg.run_dir("modip", 1) / "results.json").write_text(json.dumps(results))
+    rows, curves, missing = compare.collect_rows(cfg)
+    assert rows["finals"] == {compare.BC_LABEL: [5.0], "MODIP (policy only)": [7.0]}
+    assert "MODIP (planner)" not in curves and not missing
+
+
 def test_grid_rejects_unknown_keys_and_methods(capsys):
     assert compare.main(["nope=1"]) == 2
     assert compare.main(["methods=[modip,sac]"]) == 2

@@ -19,7 +19,7 @@ import pytest
 import torch
 from test_training import TINY_SIZES
 
-from torchrl_modip import diagnose, train
+from torchrl_modip import diagnose, diagnose_planner, train
 from torchrl_modip import evaluate as evaluate_cli
 from torchrl_modip.collect import collect
 
@@ -160,16 +160,22 @@ def test_evaluate_cli(minari_root, tmp_path, capsys):
     assert len(capsys.readouterr().err.strip().splitlines()) == 2
 
 
+@pytest.fixture(scope="module")
+def pretrained_checkpoint(minari_root, tmp_path_factory) -> str:
+    """``checkpoint=<path>`` of a tiny run stopped after pretraining."""
+    run_dir = tmp_path_factory.mktemp("pretrained") / "run"
+    args = [*TINY, *data_args(minari_root), f"run_dir={run_dir}", "online.total_steps=0"]
+    assert train.main(args) == 0
+    return f"checkpoint={run_dir / 'checkpoints' / 'last.pt'}"
+
+
 def test_evaluate_replaces_planner_settings_and_diagnose_reads_the_critic(
-    minari_root, tmp_path, capsys
+    pretrained_checkpoint, capsys
 ):
     """``evaluate planner.<setting>=...`` acts with the replaced setting (a bad one is one error
     line); ``diagnose`` compares the critic with the dataset's discounted returns."""
-    run_dir = tmp_path / "run"
-    args = [*TINY, *data_args(minari_root), f"run_dir={run_dir}", "online.total_steps=0"]
-    assert train.main(args) == 0
+    ckpt = pretrained_checkpoint
     capsys.readouterr()
-    ckpt = f"checkpoint={run_dir / 'checkpoints' / 'last.pt'}"
     prior_only = ["planner.num_prior_samples=16", "planner.terminal=none"]
     assert evaluate_cli.main([ckpt, "episodes=1", *prior_only]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -182,6 +188,29 @@ def test_evaluate_replaces_planner_settings_and_diagnose_reads_the_critic(
     assert report["states"] == 50
     for head in ("value", "q"):
         assert -1.0 <= report[head]["spearman"] <= 1.0 and math.isfinite(report[head]["mean"])
+
+
+def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
+    pretrained_checkpoint, capsys
+):
+    """With no tail the true return is the H executed actions' (the restored simulator is
+    deterministic: no noise across repeats), and with one elite the planner's plan is its
+    top-scored proposal: both gains must then be equal, for either terminal."""
+    ckpt = pretrained_checkpoint
+    capsys.readouterr()
+    planner = ["planner.num_samples=8", "planner.num_prior_samples=8", "planner.num_elites=1"]
+    assert diagnose_planner.main([ckpt, "states=3", "tail=0", "every=2", *planner]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert (report["states"], report["candidates"], report["horizon"]) == (3, 8, 4)
+    assert report["noise"] == 0.0 and report["spread"] > 0
+    for terminal in ("value", "none"):
+        assert report[terminal]["gain_plan"]["mean"] == pytest.approx(
+            report[terminal]["gain_top"]["mean"], abs=1e-9
+        )
+        assert -1.0 <= report[terminal]["spearman"] <= 1.0
+    assert report["rewards"]["target"] == pytest.approx(report["dp_return"]["mean"], rel=1e-9)
+    assert report["gain_best"]["mean"] >= max(report["value"]["gain_top"]["mean"], 0.0)
+    assert diagnose_planner.main([ckpt, "visit=nope"]) == 2
 
 
 def test_discounted_returns_leave_out_truncated_tails():

@@ -7,6 +7,8 @@ import json
 import sys
 from collections.abc import Callable, Mapping, Sequence
 
+import yaml
+
 
 def parse_key_values(
     argv: Sequence[str], types: Mapping[str, Callable[[str], object]], required: Sequence[str]
@@ -26,6 +28,20 @@ def parse_key_values(
         raise ValueError(
             f"missing required argument(s): {', '.join(f'{key}=<...>' for key in missing)}"
         )
+    return kwargs
+
+
+def parse_with_planner(
+    argv: Sequence[str], types: Mapping[str, Callable[[str], object]], required: Sequence[str]
+) -> dict[str, object]:
+    """:func:`parse_key_values`, plus ``planner.<setting>=<value>`` arguments gathered under
+    ``"planner"`` with values read as YAML (``128``, ``none``, ``true``); the config checks them."""
+    planner = [arg.partition("=") for arg in argv if arg.startswith("planner.")]
+    kwargs = parse_key_values(
+        [arg for arg in argv if not arg.startswith("planner.")], types, required
+    )
+    if planner:
+        kwargs["planner"] = {key: yaml.safe_load(value) for key, _, value in planner}
     return kwargs
 
 

@@ -19,9 +19,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Mapping, Sequence
 
-import yaml
-
-from torchrl_modip.cli import boolean, parse_key_values, positive_int, run_main
+from torchrl_modip.cli import boolean, parse_with_planner, positive_int, run_main
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 
@@ -50,15 +48,8 @@ _ARGS: dict[str, Callable[[str], object]] = {
 
 
 def parse_args(argv: Sequence[str]) -> dict[str, object]:
-    """``key=value`` arguments -> keyword arguments; ValueError names the bad one. Values of
-    ``planner.*`` are read as YAML (``128``, ``none``, ``true``) and checked by the config."""
-    planner = [arg.partition("=") for arg in argv if arg.startswith("planner.")]
-    kwargs = parse_key_values(
-        [arg for arg in argv if not arg.startswith("planner.")], _ARGS, ("checkpoint",)
-    )
-    if planner:
-        kwargs["planner"] = {key: yaml.safe_load(value) for key, _, value in planner}
-    return kwargs
+    """``key=value`` arguments -> keyword arguments; ValueError names the bad one."""
+    return parse_with_planner(argv, _ARGS, ("checkpoint",))
 
 
 def run(

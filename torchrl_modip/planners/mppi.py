@@ -392,7 +392,22 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         scores.copy_(ret.view(batch, n))
         z_end.copy_(z_h.view(batch, n, -1))
 
-    def _returns(self, z: Tensor, actions: Tensor) -> Tensor:
+    @torch.no_grad()
+    def score(self, obs: Tensor, candidates: Tensor) -> Tensor:
+        """Eq. (6) scores ``[B, n]`` of given action sequences ``candidates [B, n, H, A]`` at
+        observations ``[B, O]``, with this planner's terminal, networks and precision: what the
+        planner ranks its candidates by (``diagnose_planner`` compares them with true returns).
+        """
+        batch, n, horizon, adim = candidates.shape
+        autocast = torch.autocast(
+            obs.device.type, self.amp_dtype, enabled=self.amp_dtype is not None
+        )
+        with _eval_mode(self.world_model, self.critic, self.prior), autocast:
+            z = self.world_model.encode(obs).repeat_interleave(n, dim=0)
+            actions = candidates.reshape(batch * n, horizon, adim).transpose(0, 1)
+            return self.score_latents(z, actions).view(batch, n).float()
+
+    def score_latents(self, z: Tensor, actions: Tensor) -> Tensor:
         """Scores of candidates ``actions [H, R, A]`` from latents ``z [R, L]``: ``[R]``."""
         return self._add_q_terminal(*self._imagine(z, actions))
 

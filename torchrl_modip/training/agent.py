@@ -153,10 +153,15 @@ class MODIPAgent(nn.Module):
         return module
 
     def planner(
-        self, planner_cfg: PlannerConfig, *, exploration_std: float | None = None
+        self,
+        planner_cfg: PlannerConfig,
+        *,
+        exploration_std: float | None = None,
+        prior: object | None = None,
     ) -> DPGuidedMPPIPlanner:
         """The DP-guided MPPI planner over this agent's networks (a TorchRL policy), with every
-        ``PlannerConfig`` setting passed by name; ``exploration_std`` replaces the config's."""
+        ``PlannerConfig`` setting passed by name; ``exploration_std`` replaces the config's,
+        ``prior`` the proposals (default: :attr:`acting_actor`)."""
         device = next(self.world_model.parameters()).device
         amp_dtype, compile, _ = resolve_precision(
             planner_cfg.precision, planner_cfg.compile, device
@@ -169,7 +174,7 @@ class MODIPAgent(nn.Module):
             self.world_model,
             self.critic,
             spec,
-            prior=self.acting_actor,
+            prior=self.acting_actor if prior is None else prior,
             prior_condition=self.condition,
             gamma=self.gamma,
             amp_dtype=amp_dtype,

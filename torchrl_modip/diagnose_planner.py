@@ -1,0 +1,318 @@
+"""Does the planner pick better actions than its prior? Eq. (6) scores against true returns.
+
+    python -m torchrl_modip.diagnose_planner checkpoint=<path> [states=40] [repeats=2]
+        [tail=200] [every=25] [visit=policy|planner] [seed=0] [planner.<setting>=<value> ...]
+
+Why: on hopper-medium the planner acted below one draw of its own DP prior (README, issue 10),
+although with ``recipe=competent`` every candidate it ranks is a draw of that DP. So either its
+scores do not rank the DP's draws by their true return, or MPPI's elite mean loses what the
+ranking found. This measures both, on the MuJoCo tasks (their simulator state can be restored).
+
+States are visited by the DP alone or, with ``visit=planner``, by the planner (episodes reset
+with ``seed``, ``seed + 1``, ..., every ``every``-th step). At each, the acting DP draws the
+planner's ``num_prior_samples`` proposals (``H`` = the planner's horizon actions each); each
+is scored by Eq. (6) with the V terminal and with none, and its true return is measured: the
+simulator state restored, the ``H`` actions executed, then the DP alone for ``tail`` steps,
+discounted with the critic's gamma, averaged over ``repeats`` rollouts. The planner's own plan
+built from exactly these proposals (MPPI's elite mean, cold start, per terminal) is rolled out
+the same way.
+
+Prints one JSON line. Per terminal: ``spearman`` (within a state, scores vs true returns,
+averaged over states), ``gain_top`` (true return of the top-scored candidate minus the mean
+over candidates, i.e. one draw of the DP) and ``gain_plan`` (the same for the planner's plan);
+``gain_best``: the best candidate's (an upper bound, biased up by the rollouts' noise) and
+``noise``/``spread``: the rollouts' standard error against the candidates' spread. Per part of
+Eq. (6): the H-step rewards imagined vs executed, and the terminal ``V(z_H)`` imagined vs
+``V(h(s_H))`` at the reached state vs the tail's return.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_modip.cli import parse_with_planner, positive_int, run_main
+from torchrl_modip.diagnose import _ranks
+from torchrl_modip.envs import make_gym_env, task_info
+from torchrl_modip.modules import get_chunk_policy
+from torchrl_modip.training import load_agent
+
+USAGE = (
+    "usage: python -m torchrl_modip.diagnose_planner checkpoint=<path> [states=40] [repeats=2] "
+    "[tail=200] [every=25] [visit=policy|planner] [seed=0] [planner.<setting>=<value> ...]"
+)
+_ARGS = {
+    "checkpoint": str,
+    "states": positive_int,
+    "repeats": positive_int,
+    "tail": int,
+    "every": positive_int,
+    "visit": str,
+    "seed": int,
+}
+_TERMINALS = ("value", "none")
+
+
+class _Proposals:
+    """A planner prior that proposes given chunks, so a planner plans from exactly these."""
+
+    def __init__(self, chunks: torch.Tensor):
+        self.chunks, self.chunk = chunks, chunks.shape[-2]
+
+    def sample_chunks(self, cond: torch.Tensor, num_samples: int) -> torch.Tensor:
+        if num_samples != self.chunks.shape[-3]:
+            raise ValueError(f"asked for {num_samples} proposals, holds {self.chunks.shape[-3]}")
+        return self.chunks
+
+
+class _Simulators:
+    """``rows`` copies of a MuJoCo task's simulator that start from one saved state."""
+
+    def __init__(self, task: str, rows: int):
+        self.envs = [make_gym_env(task).unwrapped for _ in range(rows)]
+        for env in self.envs:
+            env.reset(seed=0)
+
+    def restart(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+        for env in self.envs:
+            env.set_state(qpos, qvel)
+        return np.stack([env._get_obs() for env in self.envs])
+
+    def step(self, actions: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Step the rows still alive; returns rewards (0 where dead) and the observations."""
+        rewards = np.zeros(len(self.envs))
+        obs = []
+        for i, (env, action) in enumerate(zip(self.envs, actions)):
+            if alive[i]:
+                o, rewards[i], terminated, _, _ = env.step(action)
+                alive[i] = not terminated
+                obs.append(o)
+            else:
+                obs.append(env._get_obs())
+        return rewards, np.stack(obs)
+
+
+class _Diagnosis:
+    def __init__(self, agent, cfg, repeats: int, tail: int):
+        self.agent, self.cfg, self.repeats, self.tail = agent, cfg, repeats, tail
+        self.gamma = cfg.loss.gamma
+        self.dp = get_chunk_policy(agent.acting_actor)
+        self.scorers = {
+            t: agent.planner(cfg.replace(**{"planner.terminal": t}).planner) for t in _TERMINALS
+        }
+        self.horizon = cfg.planner.horizon
+        self.n = cfg.planner.num_prior_samples
+        if self.horizon > self.dp.chunk or self.n < 2:
+            raise ValueError(
+                f"needs planner.horizon <= the DP's chunk ({self.dp.chunk}) and "
+                f"planner.num_prior_samples >= 2, got {self.horizon} and {self.n}"
+            )
+        self.sims = _Simulators(cfg.task.name, (self.n + len(_TERMINALS)) * repeats)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The DP alone: the first action of one sampled chunk per row."""
+        obs_t = torch.as_tensor(obs, dtype=torch.float32)
+        cond = self.agent.condition(self.agent.world_model.encode(obs_t), obs_t)
+        return self.dp.sample_chunks(cond, 1)[:, 0, 0].clamp(-1, 1).double().numpy()
+
+    def rollouts(self, qpos, qvel, plans: np.ndarray) -> dict[str, np.ndarray]:
+        """True returns of ``plans [M, H, A]`` from one state, ``[M, repeats]`` each part."""
+        rows = np.repeat(plans, self.repeats, axis=0)
+        self.sims.restart(qpos, qvel)
+        alive = np.ones(len(rows), dtype=bool)
+        head = np.zeros(len(rows))
+        for k in range(self.horizon):
+            reward, obs = self.sims.step(rows[:, k], alive)
+            head += self.gamma**k * reward
+        alive_h, obs_h = alive.copy(), obs
+        tail = np.zeros(len(rows))
+        for k in range(self.tail):
+            if not alive.any():
+                break
+            reward, obs = self.sims.step(self.act(obs), alive)
+            tail += self.gamma**k * reward
+        with torch.no_grad():
+            v_h = self.agent.critic.value(
+                self.agent.world_model.encode(torch.as_tensor(obs_h, dtype=torch.float32))
+            )
+        shape = (len(plans), self.repeats)
+        return {
+            "head": head.reshape(shape),
+            "tail": tail.reshape(shape),
+            "alive": alive_h.reshape(shape),
+            "v_reached": v_h.squeeze(-1).double().numpy().reshape(shape),
+        }
+
+    @torch.no_grad()
+    def state(self, qpos, qvel, obs: np.ndarray) -> dict[str, np.ndarray]:
+        obs_t = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
+        cond = self.agent.condition(self.agent.world_model.encode(obs_t), obs_t)
+        chunks = self.dp.sample_chunks(cond, self.n).clamp(-1, 1)[:, :, : self.horizon]
+        scores = {t: s.score(obs_t, chunks)[0].double().numpy() for t, s in self.scorers.items()}
+        plans = []
+        for t in _TERMINALS:
+            planner = self.agent.planner(
+                self.cfg.replace(**{"planner.terminal": t}).planner,
+                exploration_std=0.0,
+                prior=_Proposals(chunks),
+            )
+            plans.append(planner.plan(obs_t)[1][0])
+        every = torch.cat([chunks[0], torch.stack(plans)]).double().numpy()
+        true = self.rollouts(qpos, qvel, every)
+        total = true["head"] + self.gamma**self.horizon * true["tail"]
+        return {"scores": scores, "true": true, "total": total}
+
+
+def _pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """NaN where either side is constant (no tail: the tail's return is 0 everywhere)."""
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    return _pearson(_ranks(x), _ranks(y))
+
+
+def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
+    out: dict = {}
+    gains = {"best": [], "noise": [], "spread": []}
+    for t_index, t in enumerate(_TERMINALS):
+        rho, top, plan = [], [], []
+        for r in results:
+            g = r["total"][:n].mean(1)
+            rho.append(_spearman(r["scores"][t], g))
+            top.append(g[np.argmax(r["scores"][t])] - g.mean())
+            plan.append(r["total"][n + t_index].mean() - g.mean())
+        out[t] = {
+            "spearman": float(np.nanmean(rho)),
+            "gain_top": _mean_se(top),
+            "gain_plan": _mean_se(plan),
+        }
+    for r in results:
+        g = r["total"][:n]
+        gains["best"].append(g.mean(1).max() - g.mean())
+        gains["noise"].append(
+            float(np.mean(g.std(1, ddof=1) / np.sqrt(g.shape[1])))
+            if g.shape[1] > 1
+            else float("nan")
+        )
+        gains["spread"].append(g.mean(1).std())
+    out["gain_best"] = _mean_se(gains["best"])
+    out["noise"], out["spread"] = float(np.mean(gains["noise"])), float(np.mean(gains["spread"]))
+    out["dp_return"] = _mean_se([r["total"][:n].mean() for r in results])
+    # Eq. (6) part by part, pooled over states and candidates (true parts averaged over repeats)
+    imagined_r = np.concatenate([r["scores"]["none"] for r in results])
+    imagined_v = np.concatenate(
+        [(r["scores"]["value"] - r["scores"]["none"]) / gamma_h for r in results]
+    )
+    true_r = np.concatenate([r["true"]["head"][:n].mean(1) for r in results])
+    reached_v = np.concatenate([r["true"]["v_reached"][:n].mean(1) for r in results])
+    tail = np.concatenate([r["true"]["tail"][:n].mean(1) for r in results])
+    out["rewards"] = _compare(imagined_r, true_r)
+    out["terminal_vs_reached"] = _compare(imagined_v, reached_v)
+    out["terminal_vs_tail"] = _compare(imagined_v, tail)
+    out["reached_vs_tail"] = _compare(reached_v, tail)
+    out["fell_within_h"] = float(np.mean([1 - r["true"]["alive"][:n].mean() for r in results]))
+    return out
+
+
+def _mean_se(values: Sequence[float]) -> dict[str, float]:
+    x = np.asarray(values, dtype=float)
+    return {"mean": float(x.mean()), "se": float(x.std(ddof=1) / np.sqrt(len(x)))}
+
+
+def _compare(estimate: np.ndarray, target: np.ndarray) -> dict[str, float]:
+    return {
+        "estimate": float(estimate.mean()),
+        "target": float(target.mean()),
+        "pearson": _pearson(estimate, target),
+    }
+
+
+def _visit(diag: _Diagnosis, by: str, states: int, every: int, seed: int) -> list[tuple]:
+    """``states`` simulator states (qpos, qvel, obs) along episodes of the DP alone (``by``
+    ``"policy"``) or of the planner (``"planner"``, closed loop with its warm start)."""
+    env = make_gym_env(diag.cfg.task.name).unwrapped
+    planner = diag.agent.planner(diag.cfg.planner, exploration_std=0.0)
+    visited, episode = [], 0
+    while len(visited) < states:
+        torch.manual_seed(seed + episode)
+        obs, _ = env.reset(seed=seed + episode)
+        plan = None
+        for step in range(diag.cfg.task.max_episode_steps):
+            if step % every == 0:
+                visited.append((env.data.qpos.copy(), env.data.qvel.copy(), obs.copy()))
+                if len(visited) == states:
+                    break
+            if by == "planner":
+                action, plan = planner.plan(torch.as_tensor(obs[None], dtype=torch.float32), plan)
+                action = action[0].double().numpy()
+            else:
+                action = diag.act(obs[None])[0]
+            obs, _, terminated, _, _ = env.step(action)
+            if terminated:
+                break
+        episode += 1
+    return visited
+
+
+def run(
+    checkpoint: str,
+    *,
+    states: int = 40,
+    repeats: int = 2,
+    tail: int = 200,
+    every: int = 25,
+    visit: str = "policy",
+    seed: int = 0,
+    planner: dict | None = None,
+) -> dict:
+    agent, cfg = load_agent(checkpoint, "cpu")
+    cfg = cfg.replace(**(planner or {}))
+    if task_info(cfg.task.name).suite != "mujoco":
+        raise ValueError(
+            f"diagnose_planner restores MuJoCo simulator states: it runs on the D4RL MuJoCo "
+            f"tasks (hopper, halfcheetah, walker2d), not {cfg.task.name!r}"
+        )
+    if visit not in ("policy", "planner"):
+        raise ValueError(f"visit must be policy or planner, got {visit!r}")
+    if tail < 0:
+        raise ValueError(f"tail must be >= 0, got {tail}")
+    diag = _Diagnosis(agent, cfg, repeats, tail)
+    visited = _visit(diag, visit, states, every, seed)
+    results = []
+    for i, (qpos, qvel, obs) in enumerate(tqdm(visited, desc="states")):
+        torch.manual_seed(seed + 100_003 * (i + 1))
+        results.append(diag.state(qpos, qvel, obs))
+    return {
+        "checkpoint": str(checkpoint),
+        "task": cfg.task.name,
+        "states": len(results),
+        "candidates": diag.n,
+        "horizon": diag.horizon,
+        "repeats": repeats,
+        "tail": tail,
+        "visit": visit,
+        "planner": planner or {},
+        **_summary(results, diag.n, cfg.loss.gamma**diag.horizon),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_main(
+        "diagnose_planner",
+        argv,
+        usage=USAGE,
+        doc=__doc__,
+        parse=lambda argv: parse_with_planner(argv, _ARGS, ("checkpoint",)),
+        run=lambda k: run(**k),
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())
