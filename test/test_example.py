@@ -204,6 +204,10 @@ def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
     assert (report["states"], report["candidates"], report["horizon"]) == (3, 8, 4)
     assert report["noise"] == 0.0 and report["spread"] > 0
     for terminal in ("value", "none"):
+        assert (
+            report[terminal]["gain_plan_all_elites"]["mean"]
+            != report[terminal]["gain_plan"]["mean"]
+        )
         assert report[terminal]["gain_plan"]["mean"] == pytest.approx(
             report[terminal]["gain_top"]["mean"], abs=1e-9
         )

@@ -14,12 +14,13 @@ planner's ``num_prior_samples`` proposals (``H`` = the planner's horizon actions
 is scored by Eq. (6) with the V terminal and with none, and its true return is measured: the
 simulator state restored, the ``H`` actions executed, then the DP alone for ``tail`` steps,
 discounted with the critic's gamma, averaged over ``repeats`` rollouts. The planner's own plan
-built from exactly these proposals (MPPI's elite mean, cold start, per terminal) is rolled out
-the same way.
+built from exactly these proposals (MPPI's elite mean, cold start, per terminal; with the
+configured ``num_elites`` and with all proposals as elites) is rolled out the same way.
 
 Prints one JSON line. Per terminal: ``spearman`` (within a state, scores vs true returns,
 averaged over states), ``gain_top`` (true return of the top-scored candidate minus the mean
-over candidates, i.e. one draw of the DP) and ``gain_plan`` (the same for the planner's plan);
+over candidates, i.e. one draw of the DP), ``gain_plan`` (the same for the planner's plan) and
+``gain_plan_all_elites`` (for its plan with every proposal an elite, ``num_elites = N``);
 ``gain_best``: the best candidate's (an upper bound, biased up by the rollouts' noise) and
 ``noise``/``spread``: the rollouts' standard error against the candidates' spread. Per part of
 Eq. (6): the H-step rewards imagined vs executed, and the terminal ``V(z_H)`` imagined vs
@@ -55,6 +56,8 @@ _ARGS = {
     "seed": int,
 }
 _TERMINALS = ("value", "none")
+_ELITES = ("configured", "all")  # the planner's num_elites, and every proposal an elite
+_PLANS = [(t, e) for t in _TERMINALS for e in _ELITES]  # rows after the candidates
 
 
 class _Proposals:
@@ -111,7 +114,7 @@ class _Diagnosis:
                 f"needs planner.horizon <= the DP's chunk ({self.dp.chunk}) and "
                 f"planner.num_prior_samples >= 2, got {self.horizon} and {self.n}"
             )
-        self.sims = _Simulators(cfg.task.name, (self.n + len(_TERMINALS)) * repeats)
+        self.sims = _Simulators(cfg.task.name, (self.n + len(_PLANS)) * repeats)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The DP alone: the first action of one sampled chunk per row."""
@@ -154,11 +157,12 @@ class _Diagnosis:
         chunks = self.dp.sample_chunks(cond, self.n).clamp(-1, 1)[:, :, : self.horizon]
         scores = {t: s.score(obs_t, chunks)[0].double().numpy() for t, s in self.scorers.items()}
         plans = []
-        for t in _TERMINALS:
+        for terminal, elites in _PLANS:
+            settings = {"planner.terminal": terminal}
+            if elites == "all":
+                settings["planner.num_elites"] = self.cfg.planner.num_samples
             planner = self.agent.planner(
-                self.cfg.replace(**{"planner.terminal": t}).planner,
-                exploration_std=0.0,
-                prior=_Proposals(chunks),
+                self.cfg.replace(**settings).planner, exploration_std=0.0, prior=_Proposals(chunks)
             )
             plans.append(planner.plan(obs_t)[1][0])
         every = torch.cat([chunks[0], torch.stack(plans)]).double().numpy()
@@ -181,17 +185,20 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
 def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
     out: dict = {}
     gains = {"best": [], "noise": [], "spread": []}
-    for t_index, t in enumerate(_TERMINALS):
-        rho, top, plan = [], [], []
+    for t in _TERMINALS:
+        rho, top = [], []
+        plan = {e: [] for e in _ELITES}
         for r in results:
             g = r["total"][:n].mean(1)
             rho.append(_spearman(r["scores"][t], g))
             top.append(g[np.argmax(r["scores"][t])] - g.mean())
-            plan.append(r["total"][n + t_index].mean() - g.mean())
+            for e in _ELITES:
+                plan[e].append(r["total"][n + _PLANS.index((t, e))].mean() - g.mean())
         out[t] = {
             "spearman": float(np.nanmean(rho)),
             "gain_top": _mean_se(top),
-            "gain_plan": _mean_se(plan),
+            "gain_plan": _mean_se(plan["configured"]),
+            "gain_plan_all_elites": _mean_se(plan["all"]),
         }
     for r in results:
         g = r["total"][:n]
