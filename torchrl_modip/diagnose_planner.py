@@ -80,10 +80,9 @@ class _Simulators:
         for env in self.envs:
             env.reset(seed=0)
 
-    def restart(self, qpos: np.ndarray, qvel: np.ndarray) -> np.ndarray:
+    def restart(self, qpos: np.ndarray, qvel: np.ndarray) -> None:
         for env in self.envs:
             env.set_state(qpos, qvel)
-        return np.stack([env._get_obs() for env in self.envs])
 
     def step(self, actions: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Step the rows still alive; returns rewards (0 where dead) and the observations."""
@@ -116,6 +115,7 @@ class _Diagnosis:
             )
         self.sims = _Simulators(cfg.task.name, (self.n + len(_PLANS)) * repeats)
 
+    @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The DP alone: the first action of one sampled chunk per row."""
         obs_t = torch.as_tensor(obs, dtype=torch.float32)
