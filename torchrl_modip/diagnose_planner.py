@@ -46,13 +46,22 @@ USAGE = (
     "usage: python -m torchrl_modip.diagnose_planner checkpoint=<path> [states=40] [repeats=2] "
     "[tail=200] [every=25] [visit=policy|planner] [seed=0] [planner.<setting>=<value> ...]"
 )
+_VISITS = ("policy", "planner")
+
+
+def _visit_by(value: str) -> str:
+    if value not in _VISITS:
+        raise ValueError(f"expected one of {', '.join(_VISITS)}, got {value!r}")
+    return value
+
+
 _ARGS = {
     "checkpoint": str,
     "states": positive_int,
     "repeats": positive_int,
     "tail": int,
     "every": positive_int,
-    "visit": str,
+    "visit": _visit_by,
     "seed": int,
 }
 _TERMINALS = ("value", "none")
@@ -61,10 +70,10 @@ _PLANS = [(t, e) for t in _TERMINALS for e in _ELITES]  # rows after the candida
 
 
 class _Proposals:
-    """A planner prior that proposes given chunks, so a planner plans from exactly these."""
+    """A planner prior that proposes the chunks last set, so a planner plans from exactly these."""
 
-    def __init__(self, chunks: torch.Tensor):
-        self.chunks, self.chunk = chunks, chunks.shape[-2]
+    def __init__(self, chunk: int):
+        self.chunk, self.chunks = chunk, None
 
     def sample_chunks(self, cond: torch.Tensor, num_samples: int) -> torch.Tensor:
         if num_samples != self.chunks.shape[-3]:
@@ -103,9 +112,6 @@ class _Diagnosis:
         self.agent, self.cfg, self.repeats, self.tail = agent, cfg, repeats, tail
         self.gamma = cfg.loss.gamma
         self.dp = get_chunk_policy(agent.acting_actor)
-        self.scorers = {
-            t: agent.planner(cfg.replace(**{"planner.terminal": t}).planner) for t in _TERMINALS
-        }
         self.horizon = cfg.planner.horizon
         self.n = cfg.planner.num_prior_samples
         if self.horizon > self.dp.chunk or self.n < 2:
@@ -114,12 +120,25 @@ class _Diagnosis:
                 f"planner.num_prior_samples >= 2, got {self.horizon} and {self.n}"
             )
         self.sims = _Simulators(cfg.task.name, (self.n + len(_PLANS)) * repeats)
+        # One planner per plan, all proposing the chunks set per state; the "configured" one of
+        # each terminal also scores them (the proposals do not enter Eq. (6) without "q").
+        self.proposals = _Proposals(self.horizon)
+        self.planners = {}
+        for terminal, elites in _PLANS:
+            settings = {"planner.terminal": terminal}
+            if elites == "all":
+                settings["planner.num_elites"] = cfg.planner.num_samples
+            self.planners[terminal, elites] = agent.planner(
+                cfg.replace(**settings).planner, exploration_std=0.0, prior=self.proposals
+            )
+
+    def _condition(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.agent.condition(self.agent.world_model.encode(obs), obs)
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The DP alone: the first action of one sampled chunk per row."""
-        obs_t = torch.as_tensor(obs, dtype=torch.float32)
-        cond = self.agent.condition(self.agent.world_model.encode(obs_t), obs_t)
+        cond = self._condition(torch.as_tensor(obs, dtype=torch.float32))
         return self.dp.sample_chunks(cond, 1)[:, 0, 0].clamp(-1, 1).double().numpy()
 
     def rollouts(self, qpos, qvel, plans: np.ndarray) -> dict[str, np.ndarray]:
@@ -153,19 +172,17 @@ class _Diagnosis:
     @torch.no_grad()
     def state(self, qpos, qvel, obs: np.ndarray) -> dict[str, np.ndarray]:
         obs_t = torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)
-        cond = self.agent.condition(self.agent.world_model.encode(obs_t), obs_t)
-        chunks = self.dp.sample_chunks(cond, self.n).clamp(-1, 1)[:, :, : self.horizon]
-        scores = {t: s.score(obs_t, chunks)[0].double().numpy() for t, s in self.scorers.items()}
-        plans = []
-        for terminal, elites in _PLANS:
-            settings = {"planner.terminal": terminal}
-            if elites == "all":
-                settings["planner.num_elites"] = self.cfg.planner.num_samples
-            planner = self.agent.planner(
-                self.cfg.replace(**settings).planner, exploration_std=0.0, prior=_Proposals(chunks)
-            )
-            plans.append(planner.plan(obs_t)[1][0])
-        every = torch.cat([chunks[0], torch.stack(plans)]).double().numpy()
+        chunks = self.dp.sample_chunks(self._condition(obs_t), self.n).clamp(-1, 1)
+        self.proposals.chunks = chunks[:, :, : self.horizon]
+        scores = {
+            t: self.planners[t, "configured"]
+            .score(obs_t, self.proposals.chunks)[0]
+            .double()
+            .numpy()
+            for t in _TERMINALS
+        }
+        plans = [self.planners[key].plan(obs_t)[1][0] for key in _PLANS]
+        every = torch.cat([self.proposals.chunks[0], torch.stack(plans)]).double().numpy()
         true = self.rollouts(qpos, qvel, every)
         total = true["head"] + self.gamma**self.horizon * true["tail"]
         return {"scores": scores, "true": true, "total": total}
@@ -184,7 +201,6 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
 
 def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
     out: dict = {}
-    gains = {"best": [], "noise": [], "spread": []}
     for t in _TERMINALS:
         rho, top = [], []
         plan = {e: [] for e in _ELITES}
@@ -200,17 +216,15 @@ def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
             "gain_plan": _mean_se(plan["configured"]),
             "gain_plan_all_elites": _mean_se(plan["all"]),
         }
-    for r in results:
-        g = r["total"][:n]
-        gains["best"].append(g.mean(1).max() - g.mean())
-        gains["noise"].append(
-            float(np.mean(g.std(1, ddof=1) / np.sqrt(g.shape[1])))
-            if g.shape[1] > 1
-            else float("nan")
-        )
-        gains["spread"].append(g.mean(1).std())
-    out["gain_best"] = _mean_se(gains["best"])
-    out["noise"], out["spread"] = float(np.mean(gains["noise"])), float(np.mean(gains["spread"]))
+    candidates = [r["total"][:n] for r in results]  # [n, repeats] per state
+    out["gain_best"] = _mean_se([g.mean(1).max() - g.mean() for g in candidates])
+    repeats = candidates[0].shape[1]
+    out["noise"] = (
+        float(np.mean([np.mean(g.std(1, ddof=1)) / np.sqrt(repeats) for g in candidates]))
+        if repeats > 1
+        else float("nan")
+    )
+    out["spread"] = float(np.mean([g.mean(1).std() for g in candidates]))
     out["dp_return"] = _mean_se([r["total"][:n].mean() for r in results])
     # Eq. (6) part by part, pooled over states and candidates (true parts averaged over repeats)
     imagined_r = np.concatenate([r["scores"]["none"] for r in results])
@@ -279,6 +293,9 @@ def run(
     seed: int = 0,
     planner: dict | None = None,
 ) -> dict:
+    _visit_by(visit)
+    if tail < 0:
+        raise ValueError(f"tail must be >= 0, got {tail}")
     agent, cfg = load_agent(checkpoint, "cpu")
     cfg = cfg.replace(**(planner or {}))
     if task_info(cfg.task.name).suite != "mujoco":
@@ -286,10 +303,6 @@ def run(
             f"diagnose_planner restores MuJoCo simulator states: it runs on the D4RL MuJoCo "
             f"tasks (hopper, halfcheetah, walker2d), not {cfg.task.name!r}"
         )
-    if visit not in ("policy", "planner"):
-        raise ValueError(f"visit must be policy or planner, got {visit!r}")
-    if tail < 0:
-        raise ValueError(f"tail must be >= 0, got {tail}")
     diag = _Diagnosis(agent, cfg, repeats, tail)
     visited = _visit(diag, visit, states, every, seed)
     results = []

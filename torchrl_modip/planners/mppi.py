@@ -320,9 +320,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         ``is_init`` ``[B]`` flags episode starts. Returns the action ``[B, A]`` and this step's
         plan ``[B, H, A]`` (pass it back as ``prev_mean`` at the next step).
         """
-        amp = self.amp_dtype
-        autocast = torch.autocast(obs.device.type, amp, enabled=amp is not None)
-        with _eval_mode(self.world_model, self.critic, self.prior), autocast:
+        with self._networks_planning(obs.device):
             z = self.world_model.encode(obs)
             cond = None if self.prior is None else self._prior_cond(z, obs)
             if self.policy_only:
@@ -399,10 +397,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         planner ranks its candidates by (``diagnose_planner`` compares them with true returns).
         """
         batch, n, horizon, adim = candidates.shape
-        autocast = torch.autocast(
-            obs.device.type, self.amp_dtype, enabled=self.amp_dtype is not None
-        )
-        with _eval_mode(self.world_model, self.critic, self.prior), autocast:
+        with self._networks_planning(obs.device):
             z = self.world_model.encode(obs).repeat_interleave(n, dim=0)
             actions = candidates.reshape(batch * n, horizon, adim).transpose(0, 1)
             return self.score_latents(z, actions).view(batch, n).float()
@@ -467,6 +462,14 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         return torch.cat(pieces, dim=2)[:, :, : self.horizon].permute(2, 0, 1, 3)
 
     # ---------------------------------------------------------------- helpers
+    @contextlib.contextmanager
+    def _networks_planning(self, device: torch.device):
+        """The networks in eval mode (dropout off), under ``amp_dtype`` autocast when set."""
+        amp = self.amp_dtype
+        with _eval_mode(self.world_model, self.critic, self.prior):
+            with torch.autocast(device.type, amp, enabled=amp is not None):
+                yield
+
     def _clamp(self, actions: Tensor) -> Tensor:
         if self.low is None:
             return actions
