@@ -58,14 +58,21 @@ def discounted_returns(
     return returns, complete
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    return np.argsort(np.argsort(x)).astype(float)
+def pearson(x: np.ndarray, y: np.ndarray) -> float:
+    """NaN where either side is constant (a correlation is undefined there)."""
+    if np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float:
+    return pearson(*(np.argsort(np.argsort(v)).astype(float) for v in (x, y)))
 
 
 def _correlations(target: np.ndarray, estimate: np.ndarray) -> dict[str, float]:
     return {
-        "spearman": float(np.corrcoef(_ranks(target), _ranks(estimate))[0, 1]),
-        "pearson": float(np.corrcoef(target, estimate)[0, 1]),
+        "spearman": spearman(target, estimate),
+        "pearson": pearson(target, estimate),
         "mean": float(estimate.mean()),
     }
 

@@ -37,7 +37,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_modip.cli import parse_with_planner, positive_int, run_main
-from torchrl_modip.diagnose import _ranks
+from torchrl_modip.diagnose import pearson, spearman
 from torchrl_modip.envs import make_gym_env, task_info
 from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.training import load_agent
@@ -188,17 +188,6 @@ class _Diagnosis:
         return {"scores": scores, "true": true, "total": total}
 
 
-def _pearson(x: np.ndarray, y: np.ndarray) -> float:
-    """NaN where either side is constant (no tail: the tail's return is 0 everywhere)."""
-    if np.ptp(x) == 0 or np.ptp(y) == 0:
-        return float("nan")
-    return float(np.corrcoef(x, y)[0, 1])
-
-
-def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    return _pearson(_ranks(x), _ranks(y))
-
-
 def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
     out: dict = {}
     for t in _TERMINALS:
@@ -206,7 +195,7 @@ def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
         plan = {e: [] for e in _ELITES}
         for r in results:
             g = r["total"][:n].mean(1)
-            rho.append(_spearman(r["scores"][t], g))
+            rho.append(spearman(r["scores"][t], g))
             top.append(g[np.argmax(r["scores"][t])] - g.mean())
             for e in _ELITES:
                 plan[e].append(r["total"][n + _PLANS.index((t, e))].mean() - g.mean())
@@ -251,7 +240,7 @@ def _compare(estimate: np.ndarray, target: np.ndarray) -> dict[str, float]:
     return {
         "estimate": float(estimate.mean()),
         "target": float(target.mean()),
-        "pearson": _pearson(estimate, target),
+        "pearson": pearson(estimate, target),
     }
 
 
