@@ -4,8 +4,9 @@
 recipe: competent
 planner:
   # Every candidate comes from the DP. A world model and critic trained on one policy's data
-  # score actions it never took above its own: with Gaussian candidates the planner fell to
-  # 42 from a BC policy at 464; ranking the DP's samples alone scored 1,138.
+  # score actions it never took above its own: with the preset's 112 Gaussian candidates of
+  # 128 the planner falls within 25 steps (remade hopper-medium: return 1.7 against 1,193.3
+  # for the DP alone; README "Why every candidate comes from the DP").
   num_prior_samples: ${planner.num_samples}
 schedule:
   # The paper's shares (App. D): half of each batch stays offline. Both ramps span the whole
