@@ -217,6 +217,21 @@ def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
     assert diagnose_planner.main([ckpt, "visit=nope"]) == 2
 
 
+def test_correlations_are_nan_on_constant_input_and_rank_ties_by_their_mean():
+    x = np.array([1.0, 2.0, 2.0, 3.0])
+    assert math.isnan(diagnose.pearson(np.ones(4), x))
+    assert math.isnan(diagnose.spearman(x, np.zeros(4)))
+    # Ties share rank 1.5, so a monotone copy with the same ties correlates exactly 1.
+    assert diagnose.spearman(x, 10 * x + 1) == pytest.approx(1.0)
+    assert diagnose.spearman(x, -x) == pytest.approx(-1.0)
+    y = np.array([0.0, 1.0, 1.0, 0.0])
+    # Ranks (1, 2.5, 2.5, 4) against (1.5, 3.5, 3.5, 1.5): zero by symmetry.
+    assert diagnose.spearman(x, y) == pytest.approx(0.0)
+    # Hand-computed: ranks (1, 2.5, 2.5, 4) vs (1, 2, 3, 4).
+    expected = np.corrcoef([1, 2.5, 2.5, 4], [1, 2, 3, 4])[0, 1]
+    assert diagnose.spearman(x, np.arange(4.0)) == pytest.approx(expected)
+
+
 def test_discounted_returns_leave_out_truncated_tails():
     reward = np.ones(5)
     done = np.array([0, 0, 1, 0, 0], dtype=bool)  # a terminated episode, then a cut-off one

@@ -65,8 +65,15 @@ def pearson(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(x, y)[0, 1])
 
 
+def _average_ranks(v: np.ndarray) -> np.ndarray:
+    """Ranks with ties sharing their mean rank: sparse returns and success logits tie often."""
+    values, inverse, counts = np.unique(v, return_inverse=True, return_counts=True)
+    first = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    return (first + (counts - 1) / 2.0)[inverse.reshape(-1)]
+
+
 def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    return pearson(*(np.argsort(np.argsort(v)).astype(float) for v in (x, y)))
+    return pearson(_average_ranks(np.asarray(x)), _average_ranks(np.asarray(y)))
 
 
 def _correlations(target: np.ndarray, estimate: np.ndarray) -> dict[str, float]:
