@@ -76,6 +76,15 @@ def test_bad_override_one_line(args, expected, capsys):
     assert len(err) == 1 and expected in err[0]
 
 
+def test_planner_settings_read_like_hydra_on_the_evaluate_command_line():
+    # PyYAML alone reads 1e-6 as a string; Hydra (the training command line) reads a float.
+    kwargs = evaluate_cli.parse_args(
+        ["checkpoint=x.pt", "planner.temperature=1e-6", "planner.terminal=none"]
+    )
+    assert kwargs["planner"] == {"planner.temperature": 1e-6, "planner.terminal": "none"}
+    assert train.compose(["planner.temperature=1e-6"])["planner"]["temperature"] == 1e-6
+
+
 def test_missing_dataset_is_recorded_then_trained(tmp_path, capsys):
     args = [
         f"task.dataset_root={tmp_path / 'empty_root'}",

@@ -41,8 +41,20 @@ def parse_with_planner(
         [arg for arg in argv if not arg.startswith("planner.")], types, required
     )
     if planner:
-        kwargs["planner"] = {key: yaml.safe_load(value) for key, _, value in planner}
+        kwargs["planner"] = {key: _yaml_value(value) for key, _, value in planner}
     return kwargs
+
+
+def _yaml_value(text: str) -> object:
+    """A YAML scalar, with ``1e-6`` a number: YAML 1.1 (PyYAML) reads it as a string, Hydra's
+    grammar as a float, and the same setting must mean the same on both command lines."""
+    value = yaml.safe_load(text)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    return value
 
 
 def boolean(value: str) -> bool:
