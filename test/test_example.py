@@ -164,9 +164,13 @@ def test_evaluate_cli(minari_root, tmp_path, capsys):
     for mode in ("planner", "policy", "bc"):
         assert evaluate_cli.main([f"checkpoint={ckpt}", "episodes=1", f"mode={mode}"]) == 0
         assert f'"mode": "{mode}"' in capsys.readouterr().out
+    assert evaluate_cli.main([f"checkpoint={ckpt}", "episodes=1", "mode=bc", "draws=8"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["draws"] == 8
     assert evaluate_cli.main([f"checkpoint={tmp_path / 'nope.pt'}"]) == 2
     assert evaluate_cli.main([f"checkpoint={ckpt}", "mode=x"]) == 2
-    assert len(capsys.readouterr().err.strip().splitlines()) == 2
+    assert evaluate_cli.main([f"checkpoint={ckpt}", "mode=planner", "draws=8"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and "draws=8 applies to a diffusion policy read alone" in err[2]
 
 
 @pytest.fixture(scope="module")

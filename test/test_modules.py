@@ -275,6 +275,18 @@ def test_diffusion_deterministic_readout_is_a_draw_from_the_policy():
             chunks[kind] = actor(td.clone())["action_chunk"]
     assert len(calls) == 2 * dp.denoising_steps
     torch.testing.assert_close(*chunks.values())
+    # ``deterministic_draws = n``: the mean of the n chunks sample_chunks draws from that RNG state
+    # (evaluate ... draws=n), far narrower across seeds than one draw.
+    dp.deterministic_draws = 64
+    torch.manual_seed(3)
+    drawn = dp.sample_chunks(torch.ones(1), 64)
+    torch.manual_seed(3)
+    torch.testing.assert_close(dp.deterministic_chunks(torch.ones(1)), drawn.mean(-3))
+    means = []
+    for seed in range(30):
+        torch.manual_seed(seed)
+        means.append(dp.deterministic_chunks(torch.ones(1)).item())
+    assert abs(sum(means) / 30 - 0.4) < 0.06 and torch.tensor(means).std() < reads.std() / 4
 
 
 def test_diffusion_covers_both_modes_gaussian_collapses():

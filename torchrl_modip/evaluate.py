@@ -1,14 +1,17 @@
 """Evaluate a saved MODIP agent.
 
     python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] [mode=planner|policy|bc]
-        [seed=0] [device=cpu] [max_steps=<task's>] [ema=true] [planner.<setting>=<value> ...]
+        [seed=0] [device=cpu] [max_steps=<task's>] [ema=true] [draws=1]
+        [planner.<setting>=<value> ...]
 
 ``mode=planner`` (default) acts with the DP-guided planner, ``policy`` with the fine-tuned
 diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all repeatable (torch is
 seeded per episode; the DP acts with a sample, it has no mode), on the checkpoint's task (its
 env settings from the saved config). With ``policy.ema_decay > 0`` the DP acts (alone and as
 the planner's prior) with its EMA, as in the run; ``ema=false`` acts with its trained weights
-instead. ``planner.<setting>=<value>`` replaces one of the saved planner settings
+instead. ``draws=n`` (modes ``policy`` and ``bc``, a diffusion policy) executes the mean of ``n``
+sampled chunks at each step instead of one sample: the DP's counterpart of a Gaussian policy's
+deterministic ``tanh(μ)``, for comparing the two priors on one footing. ``planner.<setting>=<value>`` replaces one of the saved planner settings
 (``PlannerConfig``), e.g. ``planner.num_prior_samples=128 planner.terminal=none`` to see how the
 planner ranks its prior's candidates alone. Prints one JSON line: the mean return (dense tasks)
 or success rate (sparse tasks), the per-episode values and the planner settings replaced.
@@ -20,12 +23,13 @@ import sys
 from collections.abc import Callable, Mapping, Sequence
 
 from torchrl_modip.cli import boolean, parse_with_planner, positive_int, run_main
+from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 
 USAGE = (
     "usage: python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] "
-    "[mode=planner|policy|bc] [seed=0] [device=cpu] [max_steps=N] [ema=true|false]"
+    "[mode=planner|policy|bc] [seed=0] [device=cpu] [max_steps=N] [ema=true|false] [draws=1]"
 )
 _MODES = ("planner", "policy", "bc")
 
@@ -44,6 +48,7 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "device": str,
     "max_steps": positive_int,
     "ema": boolean,
+    "draws": positive_int,
 }
 
 
@@ -61,6 +66,7 @@ def run(
     device: str = "cpu",
     max_steps: int | None = None,
     ema: bool = True,
+    draws: int = 1,
     planner: Mapping[str, object] | None = None,
 ) -> dict:
     """Evaluate the agent of ``checkpoint``, with the saved planner settings that ``planner``
@@ -72,6 +78,14 @@ def run(
         policy = agent.planner(cfg.planner, exploration_std=0.0)
     else:
         policy = agent.policy(bc=mode == "bc")
+    if draws > 1:
+        chunk_policy = get_chunk_policy(policy)
+        if mode == "planner" or not hasattr(chunk_policy, "deterministic_draws"):
+            raise ValueError(
+                f"draws={draws} applies to a diffusion policy read alone (mode=policy or bc); "
+                f"this is mode={mode} with a {type(chunk_policy).__name__}"
+            )
+        chunk_policy.deterministic_draws = draws
     primer = agent.planner(cfg.planner).make_primer()
     env = make_task_env(cfg.task, seed=seed, device="cpu", primer=primer)
     result = evaluate(
@@ -85,6 +99,8 @@ def run(
         desc=f"eval {mode}",
     )
     summary = {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode}
+    if draws > 1:
+        summary["draws"] = draws
     if agent.ema_decay > 0:
         summary["ema"] = agent.actor_ema is not None
     replaced = {key: getattr(cfg.planner, key.split(".", 1)[1]) for key in planner or {}}

@@ -59,8 +59,13 @@ class DiffusionChunkPolicy(nn.Module):
     same DP scored 278.5 with one fixed noise draw where fresh samples scored 1,159.7, and the
     noise-free chain from zero scored below sampling too (the 3k-update BC: 771.0 against
     1,209.4; README "How the DP alone is read out"). The evaluation seeds torch per episode, so
-    its results repeat.
+    its results repeat. ``deterministic_draws = n > 1`` reads out the mean of ``n`` draws
+    instead, a Monte-Carlo ``E[chunk | cond]``: the analogue of a Gaussian policy's ``tanh(μ)``
+    (``python -m torchrl_modip.evaluate ... draws=n``); the mean of a multimodal DP can fall
+    between its modes, so 1 stays the default.
     """
+
+    deterministic_draws: int = 1
 
     def __init__(
         self,
@@ -158,5 +163,6 @@ class DiffusionChunkPolicy(nn.Module):
         return x.view(*batch, num_samples, self.chunk, self.action_dim)
 
     def deterministic_chunks(self, cond: Tensor) -> Tensor:
-        """One chunk per condition ``[..., H_π, A]``: a sample from the global RNG (docstring)."""
-        return self.sample_chunks(cond, 1).squeeze(-3)
+        """One chunk per condition ``[..., H_π, A]``: a sample from the global RNG, or the mean
+        of ``deterministic_draws`` samples (docstring)."""
+        return self.sample_chunks(cond, self.deterministic_draws).mean(-3)
