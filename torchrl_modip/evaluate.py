@@ -11,10 +11,11 @@ env settings from the saved config). With ``policy.ema_decay > 0`` the DP acts (
 the planner's prior) with its EMA, as in the run; ``ema=false`` acts with its trained weights
 instead. ``draws=n`` (modes ``policy`` and ``bc``, a diffusion policy) executes the mean of ``n``
 sampled chunks at each step instead of one sample: the DP's counterpart of a Gaussian policy's
-deterministic ``tanh(μ)``, for comparing the two priors on one footing. ``planner.<setting>=<value>`` replaces one of the saved planner settings
-(``PlannerConfig``), e.g. ``planner.num_prior_samples=128 planner.terminal=none`` to see how the
-planner ranks its prior's candidates alone. Prints one JSON line: the mean return (dense tasks)
-or success rate (sparse tasks), the per-episode values and the planner settings replaced.
+deterministic ``tanh(μ)``, for comparing the two priors on one footing.
+``planner.<setting>=<value>`` replaces one of the saved planner settings (``PlannerConfig``),
+e.g. ``planner.num_prior_samples=128 planner.terminal=none`` to see how the planner ranks its
+prior's candidates alone. Prints one JSON line: the mean return (dense tasks) or success rate
+(sparse tasks), the per-episode values and the planner settings replaced.
 """
 
 from __future__ import annotations
