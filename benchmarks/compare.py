@@ -38,7 +38,8 @@ Every method gets the same data (never downloaded, never a recorded fallback), b
 length and evaluation (``eval_episodes`` deterministic episodes, reset seeds
 ``seed + 10000 + i``). A run is finished when its ``results.json`` has an evaluation at
 ``total_steps``; a rerun of the grid skips finished runs and resumes the others from their
-checkpoints. Then, from the finished runs, it writes ``<grid_dir>/table.md`` (mean ± sample std
+checkpoints; SIGTERM to the grid is passed on to the running run (it checkpoints) and starts
+no further one. Then, from the finished runs, it writes ``<grid_dir>/table.md`` (mean ± sample std
 over seeds of the final metric per method, BC included, and of each seed's mean over its last
 ``last_evals`` evaluations), ``<grid_dir>/<task>.png`` (metric vs env steps, a band of ± one
 std over seeds per method, BC as a horizontal line) and ``<grid_dir>/summary.json``. Exit
@@ -50,6 +51,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -255,13 +257,32 @@ def run_grid(cfg: GridConfig) -> list[str]:
             run_dir.mkdir(parents=True, exist_ok=True)
             print(f"compare: {name} running (output: {run_dir / 'grid.log'})", flush=True)
             with open(run_dir / "grid.log", "a") as log:
-                proc = subprocess.run(
-                    command(cfg, method, seed), stdout=log, stderr=subprocess.STDOUT
-                )
-            if proc.returncode or read_results(cfg, method, seed) is None:
-                print(f"compare: {name} failed (exit {proc.returncode}), see its grid.log")
+                code, stopped = _run_child(command(cfg, method, seed), log)
+            if stopped:
+                print(f"compare: stopped by SIGTERM during {name}; rerun the command to resume")
+                return [*failed, name]
+            if code or read_results(cfg, method, seed) is None:
+                print(f"compare: {name} failed (exit {code}), see its grid.log")
                 failed.append(name)
     return failed
+
+
+def _run_child(cmd: list[str], log) -> tuple[int, bool]:
+    """One run as a child process; returns its exit code and whether the grid was stopped.
+    A SIGTERM to the grid is passed on to the run (which checkpoints on it) and stops the grid,
+    so stopping the grid leaves no orphan run behind."""
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    stopped = []
+
+    def forward(signum, _frame):
+        stopped.append(signum)
+        proc.send_signal(signum)
+
+    previous = signal.signal(signal.SIGTERM, forward)
+    try:
+        return proc.wait(), bool(stopped)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:

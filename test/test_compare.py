@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import signal
+import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -214,6 +217,56 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
     assert compare.main([f"grid={path}", "mode=report", "seeds=[0,1]"]) == 1  # s1 missing
     assert "Not finished (left out): modip-s1" in (tmp_path / "grid" / "table.md").read_text()
     assert mtimes == {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
+
+
+def _read_lines(path: Path) -> list[str]:
+    return path.read_text().splitlines() if path.is_file() else []
+
+
+def _processes_naming(text: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and text in (entry / "cmdline").read_text():
+                pids.append(int(entry.name))
+        except OSError:
+            pass  # gone meanwhile
+    return pids
+
+
+def test_sigterm_to_the_grid_stops_its_run_with_a_checkpoint(minari_root, tmp_path):
+    """Stopping ``compare.py`` with SIGTERM passes the signal on to the run it waits for (which
+    checkpoints) instead of leaving that run behind, and starts no further run."""
+    rlpd_args = ["hidden=[16,16]", "batch_size=8", "utd=1", "warmup=20", "num_qvalue_nets=3"]
+    grid = {"task": "hopper", "dataset": DATASET, "dataset_root": str(minari_root)}
+    grid.update(seeds=[0, 1], methods=["rlpd"], total_steps=100_000, eval_every=100_000)
+    grid.update(eval_episodes=1, max_episode_steps=20, rlpd=rlpd_args)
+    grid["grid_dir"] = str(tmp_path / "grid")
+    path = tmp_path / "grid.yaml"
+    path.write_text(yaml.safe_dump(grid))
+    run_dir = tmp_path / "grid" / "rlpd-s0"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "benchmarks" / "compare.py"), f"grid={path}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while len(_read_lines(run_dir / "log.csv")) < 2:  # step 0 logged: the run is in its loop
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.2)
+        assert _processes_naming(f"run_dir={run_dir}")
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+        orphans = _processes_naming(f"run_dir={run_dir}")
+        for pid in orphans:  # what the grid left behind: the failure, not a stray process
+            os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == 1 and "stopped by SIGTERM during rlpd-s0" in out
+    assert not orphans
+    assert (run_dir / "last.pt").is_file() and not (tmp_path / "grid" / "rlpd-s1").exists()
 
 
 def test_report_leaves_out_modes_a_run_did_not_evaluate(tmp_path):
