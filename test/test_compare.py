@@ -219,10 +219,6 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
     assert mtimes == {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
 
 
-def _read_lines(path: Path) -> list[str]:
-    return path.read_text().splitlines() if path.is_file() else []
-
-
 def _processes_naming(text: str) -> list[int]:
     pids = []
     for entry in Path("/proc").iterdir():
@@ -253,7 +249,8 @@ def test_sigterm_to_the_grid_stops_its_run_with_a_checkpoint(minari_root, tmp_pa
     )
     try:
         deadline = time.monotonic() + 120
-        while len(_read_lines(run_dir / "log.csv")) < 2:  # step 0 logged: the run is in its loop
+        # step 0 logged: the run is in its loop (the header is written before it)
+        while not ((run_dir / "log.csv").is_file() and _log_steps(run_dir)):
             assert proc.poll() is None and time.monotonic() < deadline
             time.sleep(0.2)
         assert _processes_naming(f"run_dir={run_dir}")
