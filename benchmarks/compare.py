@@ -112,8 +112,9 @@ class GridConfig:
     eval_episodes: int = 10
     last_evals: int = 2
     max_episode_steps: int | None = None
-    # MODIP and the MLP prior: the quick sizes, 20k model updates (the critic ranks the data's
-    # states after 20k, not after the preset's 3k; README "The comparison grid"), competent data.
+    # MODIP and the MLP prior: the quick sizes, 20k model updates (on hopper the critic ranks the
+    # data's states after 20k, not after the preset's 3k; docs/evidence.md "Hopper-medium, the
+    # first dataset"), competent data.
     modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
     rlpd: tuple[str, ...] = ("utd=5",)
     grid_dir: str = "runs/compare"

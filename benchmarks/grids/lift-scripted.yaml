@@ -1,5 +1,15 @@
 # python benchmarks/compare.py grid=benchmarks/grids/lift-scripted.yaml  [mode=report]
-# Seeds, budget, evaluation and each method's settings: GridConfig's defaults (benchmarks/compare.py).
+# Seeds and evaluation: GridConfig's defaults (benchmarks/compare.py); the rest is set here.
 task: lift
 dataset: datasets/lift_scripted10.hdf5
 grid_dir: runs/compare/lift-scripted
+# 5k online env steps (the issue fixes 20k for the dense tasks only): 3 seeds of every method fit
+# one session on this 2-core machine (README "Scripted Lift"). Demos succeed in 25-45 steps.
+total_steps: 5000
+eval_every: 2500
+# The preset's own 3k model updates (hopper's 20k were for a critic on 2*10^5 transitions; these
+# demos hold 310): the 10-demo BC rate was chosen with this pretraining (docs/evidence.md
+# "Scripted Lift demonstrations").
+modip: [preset=quick, recipe=competent]
+# RLPD's 5k random warm-up would be the whole budget; 1k leaves it 4k steps of its own policy.
+rlpd: [utd=5, warmup=1000]

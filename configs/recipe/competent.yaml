@@ -6,7 +6,7 @@ planner:
   # Every candidate comes from the DP. A world model and critic trained on one policy's data
   # score actions it never took above its own: with the preset's 112 Gaussian candidates of
   # 128 the planner falls within 25 steps (remade hopper-medium: return 1.7 against 1,193.3
-  # for the DP alone; README "Why every candidate comes from the DP").
+  # for the DP alone; docs/evidence.md "Why every candidate comes from the DP").
   num_prior_samples: ${planner.num_samples}
 schedule:
   # The paper's shares (App. D): half of each batch stays offline. Both ramps span the whole
