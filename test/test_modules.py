@@ -300,6 +300,35 @@ def test_diffusion_covers_both_modes_gaussian_collapses():
     assert (samples.abs() < 0.4).float().mean() > 0.2  # and a lot of mass in the gap
 
 
+def _fit_switch(nll_beta: float) -> tuple[float, float]:
+    """Clone a state-dependent ±1 action (a gripper: closed on ~31 % of states) beside a
+    precise continuous one; the share of closed and open states whose ``tanh(μ)`` has the
+    right sign."""
+    torch.manual_seed(0)
+    gp = GaussianChunkPolicy(4, 2, chunk=1, mlp_dim=64, nll_beta=nll_beta)
+    opt = torch.optim.Adam(gp.parameters(), lr=3e-4)
+    for _ in range(600):
+        x = torch.randn(256, 4)
+        closed = (x[:, 0] > 0.5).float() * 2 - 1
+        chunk = torch.stack([(0.5 * x[:, 1]).tanh() + 0.02 * torch.randn(256), closed], -1)
+        loss = gp.bc_loss(x, chunk[:, None])
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(gp.parameters(), 10.0)
+        opt.step()
+    x = torch.randn(2000, 4)
+    closed, grip = x[:, 0] > 0.5, gp.deterministic_chunks(x)[:, 0, 1]
+    return (grip[closed] > 0).float().mean().item(), (grip[~closed] < 0).float().mean().item()
+
+
+def test_gaussian_bc_clones_a_saturated_switch():
+    """The default β-NLL learns where the switch closes; the plain NLL (β = 0) raises σ on the
+    closing states instead and keeps the majority's sign (the Lift gripper failure)."""
+    assert min(_fit_switch(GaussianChunkPolicy(1, 1).nll_beta)) > 0.95
+    closed_right, open_right = _fit_switch(0.0)
+    assert closed_right < 0.5 and open_right > 0.95
+
+
 def test_world_model_and_critic_name_a_missing_key():
     world_model = LatentWorldModel(5, 2, latent_dim=10, enc_dim=8, mlp_dim=8)
     critic = Critic(10, 2, mlp_dim=8)

@@ -234,7 +234,8 @@ def make_gaussian_actor(
     **policy_kwargs,
 ) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` over a new :class:`GaussianChunkPolicy` (``policy_kwargs``:
-    its ``chunk``, ``mlp_dim``, ``log_std_min``, ``log_std_max``, with its defaults)."""
+    its ``chunk``, ``mlp_dim``, ``log_std_min``, ``log_std_max``, ``nll_beta``, with its
+    defaults)."""
     policy = GaussianChunkPolicy(cond_dim, action_dim, **policy_kwargs)
     return make_chunk_actor(policy, in_key=in_key, spec=spec)
 

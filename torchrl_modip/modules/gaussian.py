@@ -24,6 +24,13 @@ class GaussianChunkPolicy(nn.Module):
     Mish); ``log σ`` is squashed into ``[log_std_min, log_std_max]`` as in TD-MPC2, with a
     minimum of -5 (rather than -10) so the distillation NLL stays well conditioned.
     ``deterministic_chunks`` is ``tanh(μ)``.
+
+    ``bc_loss`` is the β-NLL of Seitzer et al. (2022), each dimension's Gaussian term weighted
+    by ``stop_grad(σ^{2β})``. With β = 0 (the plain NLL) a target that the mean misses is
+    "explained" by raising σ there instead of moving μ: on the scripted Lift demos, whose
+    gripper actions are exactly ±1, the cloned gripper never closed (σ at its maximum on the
+    closing states, 0/10 successes; docs/evidence.md "The MLP prior's BC"). β = 0.5 is the
+    paper's recommendation; β = 1 gives the mean the squared-error gradient.
     """
 
     def __init__(
@@ -35,10 +42,12 @@ class GaussianChunkPolicy(nn.Module):
         mlp_dim: int = 512,
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
+        nll_beta: float = 0.5,
     ):
         super().__init__()
         self.cond_dim, self.action_dim, self.chunk = cond_dim, action_dim, chunk
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
+        self.nll_beta = nll_beta
         self.net = mlp(cond_dim, [mlp_dim, mlp_dim], 2 * chunk * action_dim)
 
     def _mean_log_std(self, cond: Tensor) -> tuple[Tensor, Tensor]:
@@ -50,12 +59,14 @@ class GaussianChunkPolicy(nn.Module):
         """Negative log-likelihood of target chunks ``[..., H_π, A]`` under the tanh-Gaussian.
 
         Targets are clipped to ±(1 − 1e-6) before ``atanh``; the tanh Jacobian term is included
-        (it does not depend on the parameters, but makes the value a true NLL).
+        (it does not depend on the parameters, but makes the value a true NLL at β = 0).
         """
         mean, log_std = self._mean_log_std(cond)
         a = chunk.flatten(-2).clamp(-1 + 1e-6, 1 - 1e-6)
         u = torch.atanh(a)
         gauss = -0.5 * ((u - mean) * torch.exp(-log_std)).pow(2) - log_std - _HALF_LOG_2PI
+        if self.nll_beta:
+            gauss = gauss * torch.exp(2 * self.nll_beta * log_std.detach())
         log_det = 2 * (math.log(2) - u - F.softplus(-2 * u))  # log(1 - tanh(u)²), stably
         nll = -(gauss - log_det).sum(-1)
         return nll if reduction == "none" else nll.mean()

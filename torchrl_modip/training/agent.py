@@ -81,7 +81,12 @@ class MODIPAgent(nn.Module):
             )
         else:
             self.actor = make_gaussian_actor(
-                cond_dim, action_dim, chunk=p.chunk, in_key=POLICY_COND_KEY, mlp_dim=p.mlp_dim
+                cond_dim,
+                action_dim,
+                chunk=p.chunk,
+                in_key=POLICY_COND_KEY,
+                mlp_dim=p.mlp_dim,
+                nll_beta=p.nll_beta,
             )
         self.ema_decay = p.ema_decay
         # Built now, not at freeze_bc: planners built before then hold it as their prior.

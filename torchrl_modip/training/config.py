@@ -134,6 +134,7 @@ class PolicyConfig:
     dropout: float = _default(DiffusionChunkPolicy, "dropout")  # [D]
     emb_dim: int = _default(DiffusionChunkPolicy, "emb_dim")  # [D] diffusion step embedding
     mlp_dim: int = _default(GaussianChunkPolicy, "mlp_dim")  # [ours] TD-MPC2's MLP width
+    nll_beta: float = _default(GaussianChunkPolicy, "nll_beta")  # [ours] its BC loss's β-NLL
     ema_decay: float = 0.0  # [ours] 0: act with the trained DP; else its EMA (from BC, issue 10)
 
 
@@ -476,6 +477,7 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("policy.hidden", lambda v: v > 0, _POSITIVE),
     ("policy.blocks", lambda v: v > 0, _POSITIVE),
     ("policy.dropout", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
+    ("policy.nll_beta", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     ("policy.ema_decay", lambda v: 0.0 <= v < 1.0, "must be in [0, 1)"),
     ("planner.horizon", lambda v: v > 0, _POSITIVE),
     ("planner.num_samples", lambda v: v > 0, _POSITIVE),
