@@ -271,17 +271,25 @@ def run_grid(cfg: GridConfig) -> list[str]:
 def _run_child(cmd: list[str], log) -> tuple[int, bool]:
     """One run as a child process; returns its exit code and whether the grid was stopped.
     A SIGTERM to the grid is passed on to the run (which checkpoints on it) and stops the grid,
-    so stopping the grid leaves no orphan run behind."""
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-    stopped = []
+    so stopping the grid leaves no orphan run behind. The handler is in place before the child
+    starts; a signal that comes while it starts is passed on once it has (exactly once: a
+    second SIGTERM makes a run exit without its checkpoint)."""
+    proc, received, forwarded = None, 0, 0
 
     def forward(signum, _frame):
-        stopped.append(signum)
-        proc.send_signal(signum)
+        nonlocal received, forwarded
+        received += 1
+        if proc is not None:
+            proc.send_signal(signum)
+            forwarded += 1
 
     previous = signal.signal(signal.SIGTERM, forward)
     try:
-        return proc.wait(), bool(stopped)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+        if received > forwarded:  # came while the child was starting
+            forwarded += 1
+            proc.send_signal(signal.SIGTERM)
+        return proc.wait(), received > 0
     finally:
         signal.signal(signal.SIGTERM, previous)
 

@@ -266,6 +266,35 @@ def test_sigterm_to_the_grid_stops_its_run_with_a_checkpoint(minari_root, tmp_pa
     assert (run_dir / "last.pt").is_file() and not (tmp_path / "grid" / "rlpd-s1").exists()
 
 
+_STARTING_SIGTERM = """
+import signal, subprocess, sys
+sys.path.insert(0, sys.argv[1])
+import compare
+
+class Popen(subprocess.Popen):  # SIGTERM to the grid while its run is starting
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        signal.raise_signal(signal.SIGTERM)
+
+compare.subprocess.Popen = Popen
+child = [sys.executable, "-c", "import time; time.sleep(60)"]
+print(compare._run_child(child, None))
+"""
+
+
+def test_sigterm_while_the_run_starts_is_passed_on():
+    """A SIGTERM that comes while the grid starts a run is not lost (nor kills the grid): it
+    reaches the run once the run exists, and the grid reports itself stopped."""
+    out = subprocess.run(
+        [sys.executable, "-c", _STARTING_SIGTERM, str(ROOT / "benchmarks")],
+        capture_output=True,
+        text=True,
+        timeout=50,
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"({-signal.SIGTERM}, True)"
+
+
 def test_report_leaves_out_modes_a_run_did_not_evaluate(tmp_path):
     """A run made with ``eval.modes=[policy]`` has no planner entries: the report gives its
     policy and BC rows and no planner row, instead of failing on the missing key."""

@@ -27,7 +27,7 @@ from torchrl_modip.modules import (
 )
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 from torchrl_modip.planners.fused import FusedLatentRollout
-from torchrl_modip.planners.mppi import TERMINALS
+from torchrl_modip.planners.mppi import READOUTS, TERMINALS
 
 GAMMA = 0.99
 
@@ -170,6 +170,68 @@ def test_policy_only_acts_with_prior_and_continues_short_chunks(chunk):
     action, plan = planner.plan(X0)
     torch.testing.assert_close(action, -X0 @ LQR["k"].T)
     torch.testing.assert_close(plan, LQRPrior(chunk=4).sample_chunks(X0, 1)[:, 0])
+
+
+# ------------------------------------------------------------------ read-outs
+class FirstActionModel(LQRModel):
+    """Reward a[0]: a candidate's score is known from its actions."""
+
+    def reward(self, z, a):
+        return a[:, :1]
+
+
+class FixedPrior:
+    """Proposes the same ``[n, H, A]`` candidates at every condition."""
+
+    action_dim, cond_dim, chunk = 2, 4, 4
+
+    def __init__(self, candidates):
+        self.candidates = candidates
+
+    def sample_chunks(self, cond, num_samples, *, generator=None):
+        return self.candidates.expand(cond.shape[0], *self.candidates.shape).clone()
+
+
+def _readout_planner(candidates, readout, temperature=1.0):
+    n = len(candidates)
+    return DPGuidedMPPIPlanner(
+        FirstActionModel(),
+        None,
+        SPEC,
+        prior=FixedPrior(candidates),
+        num_samples=n,
+        num_prior_samples=n,
+        num_elites=n,
+        iterations=1,
+        terminal="none",
+        readout=readout,
+        temperature=temperature,
+    )
+
+
+def test_readouts_execute_the_mean_the_best_or_a_weighted_draw():
+    """Two modes of equal score: ``mean`` executes their average, a sequence no candidate is;
+    ``best`` and ``sample`` execute a candidate itself; the warm start is the mean for all."""
+    modes = torch.tensor([[0.5, 1.0], [0.5, -1.0]]).view(2, 1, 2).expand(2, 4, 2)
+    plans = {}
+    for readout in READOUTS:
+        torch.manual_seed(0)
+        action, plans[readout] = _readout_planner(modes, readout).plan(X0.repeat(64, 1))
+        torch.testing.assert_close(plans[readout], torch.tensor([0.5, 0.0]).expand(64, 4, 2))
+        if readout == "mean":
+            torch.testing.assert_close(action, torch.tensor([0.5, 0.0]).expand(64, 2))
+        else:
+            assert (action[:, 1].abs() == 1).all()
+    # candidates with distinct scores: "best" executes the top one, "sample" draws by weight
+    values = torch.tensor([-0.5, 0.0, 0.5, 1.0])
+    candidates = values.view(4, 1, 1).expand(4, 4, 2)
+    score = values * sum(GAMMA**k for k in range(4))
+    best, _ = _readout_planner(candidates, "best").plan(X0.repeat(8, 1))
+    assert (best == 1.0).all()
+    torch.manual_seed(0)
+    drawn, _ = _readout_planner(candidates, "sample").plan(X0.repeat(20000, 1))
+    freq = (drawn[:, :1] == values).float().mean(0)
+    torch.testing.assert_close(freq, torch.softmax(score, 0), atol=0.015, rtol=0)
 
 
 # ------------------------------------------------------------------ TensorDict face and specs
@@ -351,6 +413,8 @@ def test_actor_prior_and_bad_arguments():
         _planner(terminal="q")
     with pytest.raises(ValueError):
         _planner(terminal="bogus")
+    with pytest.raises(ValueError, match="readout"):
+        _planner(readout="median")
     with pytest.raises(ValueError):
         _planner(num_elites=1000)
 

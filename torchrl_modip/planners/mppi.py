@@ -33,6 +33,7 @@ from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.planners.fused import FusedLatentRollout
 
 TERMINALS = ("value", "q", "none")
+READOUTS = ("mean", "best", "sample")
 
 
 class _PlanningSpecEnv(EnvBase):
@@ -108,7 +109,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
     by one step (zero at an episode start) with std ``max_std``; then for ``iterations`` rounds
     sample the remaining candidates from the Gaussian (clamped to the action bounds), score all of
     them with Eq. (6), keep the ``num_elites`` best and refit mean and std with weights
-    ``softmax(temperature * G)`` (App. A). The first action of the final mean is executed.
+    ``softmax(temperature * G)`` (App. A). The first action of the ``readout`` sequence is
+    executed; the final mean is the next step's warm start whatever the read-out.
 
     Args:
         world_model: offers ``encode(obs)``, ``next(z, a)``, ``reward(z, a)``; a fused
@@ -135,6 +137,12 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         gamma: discount of Eq. (6).
         terminal: ``"value"`` (V(z_H), Eq. (6)), ``"q"`` (Q(z_H, pi(z_H)) with the prior sampled
             at every candidate's terminal latent, Eq. (1)) or ``"none"``.
+        readout: which sequence is executed. ``"mean"``: the final weighted mean of the elites
+            (App. A). ``"best"``: the final iteration's highest-scoring candidate (Sec. 3: "the
+            first action ... of the best sequence"). ``"sample"``: one elite drawn with its
+            weight (TD-MPC2's code). The two last execute a candidate itself, which a
+            multimodal prior's mean is not (docs/evidence.md, "Why the planner ends below its
+            DP on Lift").
         policy_only: act with the first action of one prior chunk, without planning.
         exploration_std: std of Gaussian noise added to the executed action (data collection).
         observation_key, action_key, mean_key: TensorDict keys read and written (an input
@@ -177,6 +185,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         max_std: float = 2.0,
         gamma: float = 0.99,
         terminal: str = "value",
+        readout: str = "mean",
         policy_only: bool = False,
         exploration_std: float = 0.0,
         observation_key: NestedKey = "observation",
@@ -189,6 +198,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         prior = _resolve_prior(prior)
         if terminal not in TERMINALS:
             raise ValueError(f"terminal must be one of {TERMINALS}, got {terminal!r}")
+        if readout not in READOUTS:
+            raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
         if prior is None and (terminal == "q" or policy_only):
             raise ValueError("terminal='q' and policy_only=True need a prior")
         if prior is not None and getattr(prior_condition, "reads_observation", False):
@@ -214,7 +225,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         self.num_prior_samples, self.iterations = num_prior_samples, iterations
         self.temperature, self.gamma = temperature, gamma
         self.min_std, self.max_std = min_std, max_std
-        self.terminal, self.policy_only = terminal, policy_only
+        self.terminal, self.readout, self.policy_only = terminal, readout, policy_only
         self.exploration_std, self.amp_dtype = exploration_std, amp_dtype
         self.action_dim = spec.shape[-1]
         bounded = hasattr(spec, "space") and hasattr(spec.space, "low")
@@ -324,11 +335,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             z = self.world_model.encode(obs)
             cond = None if self.prior is None else self._prior_cond(z, obs)
             if self.policy_only:
-                mean = self._prior_sequences(z, cond, 1)[:, :, 0]
+                mean = executed = self._prior_sequences(z, cond, 1)[:, :, 0]
             else:
-                mean = self._mppi(z, cond, self._warm_start(prev_mean, is_init, z))
+                executed, mean = self._mppi(z, cond, self._warm_start(prev_mean, is_init, z))
         mean = self._clamp(mean.float())  # a weighted mean can round past a bound
-        action = mean[0]
+        action = self._clamp(executed[0].float())
         if self.exploration_std > 0:
             action = self._clamp(action + self.exploration_std * torch.randn_like(action))
         return action, mean.transpose(0, 1)
@@ -342,7 +353,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
                 mean.masked_fill_(is_init.view(1, -1, 1), 0.0)
         return mean
 
-    def _mppi(self, z: Tensor, cond: Tensor | None, mean: Tensor) -> Tensor:
+    def _mppi(self, z: Tensor, cond: Tensor | None, mean: Tensor) -> tuple[Tensor, Tensor]:
+        """The sequence to execute and the final mean, both time-major ``[H, B, A]``."""
         horizon, batch, adim = self.horizon, z.shape[0], self.action_dim
         n, n_prior, k = self.num_samples, self.num_prior_samples, self.num_elites
         actions, noise = self._candidate_buffers(batch, z.device)
@@ -352,6 +364,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             actions[:, :, :n_prior] = self._prior_sequences(z, cond, n_prior)
         warm_start, std = mean, torch.full_like(mean, self.max_std)
         failed = torch.zeros(batch, dtype=torch.bool, device=z.device)
+        elites = weights = None  # iterations=0 executes the warm start
         for i in range(self.iterations):
             if n > n_prior:
                 torch.randn(noise.shape, out=noise, device=noise.device)
@@ -379,7 +392,20 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             std = var.sqrt().clamp_(self.min_std, self.max_std)
         self.fallback_count += failed.sum()
         fallback = actions[:, :, 0] if n_prior else warm_start
-        return torch.where(failed.view(1, batch, 1), fallback, mean)
+        executed = self._read_out(elites, weights, mean)
+        failed = failed.view(1, batch, 1)
+        return torch.where(failed, fallback, executed), torch.where(failed, fallback, mean)
+
+    def _read_out(self, elites: Tensor | None, weights: Tensor | None, mean: Tensor) -> Tensor:
+        """The executed sequence ``[H, B, A]`` from the final elites ``[H, B, K, A]`` (sorted
+        best first) and their weights ``[1, B, K, 1]``."""
+        if self.readout == "mean" or elites is None:
+            return mean
+        if self.readout == "best":
+            return elites[:, :, 0]
+        horizon, batch, k, adim = elites.shape
+        idx = torch.multinomial(weights.view(batch, k), 1)  # [B, 1]
+        return elites.gather(2, idx.view(1, batch, 1, 1).expand(horizon, batch, 1, adim))[:, :, 0]
 
     def _imagine_into(self, scores: Tensor, z_end: Tensor, z: Tensor, actions: Tensor) -> None:
         """Imagine candidates ``actions [H, B, n, A]`` from latents ``z [B, L]``; write their

@@ -158,6 +158,7 @@ class PlannerConfig:
     min_std: float = _default(DPGuidedMPPIPlanner, "min_std")  # [TD-MPC2] std clamp
     max_std: float = _default(DPGuidedMPPIPlanner, "max_std")  # [TD-MPC2]
     terminal: Literal["value", "q", "none"] = _default(DPGuidedMPPIPlanner, "terminal")
+    readout: Literal["mean", "best", "sample"] = _default(DPGuidedMPPIPlanner, "readout")
     policy_only: bool = _default(DPGuidedMPPIPlanner, "policy_only")
     exploration_std: float = _default(DPGuidedMPPIPlanner, "exploration_std")  # [ours]
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
