@@ -772,6 +772,7 @@ def test_every_planner_setting_reaches_the_planner_by_name():
         "min_std": 0.1,
         "max_std": 1.5,
         "terminal": "q",
+        "readout": "sample",
         "policy_only": True,
         "exploration_std": 0.3,
     }
