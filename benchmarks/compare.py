@@ -14,8 +14,15 @@ override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset
 ``total_steps``), ``eval_every``, ``eval_episodes``, ``last_evals`` (the table's second
 read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_episode_steps``
 (default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
-those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir`` and
-``mode`` (``run`` or ``report``).
+those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir``,
+``results_dir``, ``dataset_fingerprint`` and ``mode`` (``run`` or ``report``).
+
+A grid longer than one machine's life: with ``results_dir`` each finished run's results are
+copied there (a few kB, to commit), stamped with the fingerprint of the data it was made on
+(``torchrl_modip.data.dataset_fingerprint``), and count as finished wherever the run directory
+is gone. Before any run the grid reads its dataset and refuses one whose fingerprint is not
+``dataset_fingerprint`` or not that of every kept result: results on other data (a dataset
+remade by a behaviour policy that took another course) are not these results.
 
 Why here and not in the package: it drives ``examples/modip_d4rl.py``, which is not installed
 with the library, and it is an experiment, not a part to compose.
@@ -62,7 +69,10 @@ import numpy as np
 import yaml
 
 from torchrl_modip.baselines.rlpd import default_task
+from torchrl_modip.data import dataset_fingerprint
+from torchrl_modip.training.config import TaskConfig
 from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT
+from torchrl_modip.training.tasks import load_task_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
 MODIP_SCRIPT = ROOT / "examples" / "modip_d4rl.py"
@@ -118,6 +128,10 @@ class GridConfig:
     modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
     rlpd: tuple[str, ...] = ("utd=5",)
     grid_dir: str = "runs/compare"
+    # A folder to commit: each finished run's results.json (a few kB) stamped with the data's
+    # fingerprint, so a grid too long for one machine is finished on others (README).
+    results_dir: str | None = None
+    dataset_fingerprint: str | None = None  # refuse other data than the grid's results were on
     mode: str = "run"
 
     def check(self) -> None:
@@ -139,6 +153,20 @@ class GridConfig:
 
     def run_dir(self, method: str, seed: int) -> Path:
         return Path(self.grid_dir) / f"{method}-s{seed}"
+
+    def task_config(self) -> TaskConfig:
+        """The task with the grid's data and episode length (never downloads)."""
+        return default_task(
+            self.task,
+            dataset=self.dataset,
+            dataset_kind=self.dataset_kind,
+            dataset_root=self.dataset_root,
+            max_episode_steps=self.max_episode_steps,
+        )
+
+    def archived(self, method: str, seed: int) -> Path | None:
+        """Where the run's results are kept in ``results_dir`` (None without one)."""
+        return Path(self.results_dir) / f"{method}-s{seed}.json" if self.results_dir else None
 
 
 def parse_grid(argv: Sequence[str]) -> GridConfig:
@@ -165,13 +193,7 @@ def parse_grid(argv: Sequence[str]) -> GridConfig:
             value = values[key]
             values[key] = tuple(value) if isinstance(value, list) else (value,)
     cfg = GridConfig(**values)
-    task = default_task(
-        cfg.task,
-        dataset=cfg.dataset,
-        dataset_kind=cfg.dataset_kind,
-        dataset_root=cfg.dataset_root,
-        max_episode_steps=cfg.max_episode_steps,
-    )
+    task = cfg.task_config()
     cfg = replace(
         cfg,
         dataset=task.dataset,
@@ -236,23 +258,61 @@ def command(cfg: GridConfig, method: str, seed: int) -> list[str]:
 
 
 def read_results(cfg: GridConfig, method: str, seed: int) -> dict | None:
-    """The run's ``results.json`` when the run is finished (an evaluation at ``total_steps``)."""
-    path = cfg.run_dir(method, seed) / "results.json"
-    if not path.is_file():
-        return None
-    results = json.loads(path.read_text())
-    history = results.get("history") or []
-    return results if history and history[-1]["env_steps"] >= cfg.total_steps else None
+    """The run's results when it is finished (an evaluation at ``total_steps``): the copy kept
+    in ``results_dir`` (it names its data), else the run directory's ``results.json``."""
+    for path in (cfg.archived(method, seed), cfg.run_dir(method, seed) / "results.json"):
+        if path is None or not path.is_file():
+            continue
+        results = json.loads(path.read_text())
+        history = results.get("history") or []
+        if history and history[-1]["env_steps"] >= cfg.total_steps:
+            return results
+    return None
+
+
+def grid_fingerprint(cfg: GridConfig) -> str:
+    """The fingerprint of the grid's dataset (read as its runs read it); ValueError when it is
+    not the one ``dataset_fingerprint`` or a result kept in ``results_dir`` names."""
+    found = dataset_fingerprint(load_task_dataset(cfg.task_config()))
+    expected = {"dataset_fingerprint": cfg.dataset_fingerprint} if cfg.dataset_fingerprint else {}
+    for path in sorted(Path(cfg.results_dir).glob("*.json")) if cfg.results_dir else ():
+        expected[str(path)] = json.loads(path.read_text()).get("dataset_fingerprint")
+    other = {name: fp for name, fp in expected.items() if fp != found}
+    if other:
+        raise ValueError(
+            f"{cfg.dataset} has fingerprint {found}, but {other} name other data: results on "
+            "other data are not these results. Remake the dataset with the README's commands "
+            "(the grid file names them) or give the grid another results_dir"
+        )
+    return found
+
+
+def archive(cfg: GridConfig, method: str, seed: int, fingerprint: str) -> None:
+    """Keep a finished run's results in ``results_dir``, stamped with its data's fingerprint
+    (atomically: an interrupted copy leaves the previous one)."""
+    path = cfg.archived(method, seed)
+    if path is None or path.is_file():
+        return
+    results = read_results(cfg, method, seed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps({**results, "dataset_fingerprint": fingerprint}, indent=2))
+    os.replace(tmp, path)
+    print(f"compare: {method}-s{seed} kept in {path}")
 
 
 def run_grid(cfg: GridConfig) -> list[str]:
-    """Run every unfinished (method, seed) in turn; returns the ones that failed."""
+    """Run every unfinished (method, seed) in turn; returns the ones that failed. ValueError
+    before any run when the dataset is not the one the grid's results were made on."""
+    fingerprint = grid_fingerprint(cfg)
+    print(f"compare: {cfg.dataset}, fingerprint {fingerprint}")
     failed = []
     for method in cfg.methods:
         for seed in cfg.seeds:
             name = f"{method}-s{seed}"
             if read_results(cfg, method, seed) is not None:
                 print(f"compare: {name} finished, skipped")
+                archive(cfg, method, seed, fingerprint)
                 continue
             run_dir = cfg.run_dir(method, seed)
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -265,6 +325,8 @@ def run_grid(cfg: GridConfig) -> list[str]:
             if code or read_results(cfg, method, seed) is None:
                 print(f"compare: {name} failed (exit {code}), see its grid.log")
                 failed.append(name)
+            else:
+                archive(cfg, method, seed, fingerprint)
     return failed
 
 
@@ -307,13 +369,14 @@ def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
     lasts: dict[str, list[float]] = {}
     curves: dict[str, dict[int, list[float]]] = {}
     wall: dict[str, list[float]] = {}
-    missing = []
+    missing, fingerprints = [], set()
     for method in cfg.methods:
         for seed in cfg.seeds:
             results = read_results(cfg, method, seed)
             if results is None:
                 missing.append(f"{method}-s{seed}")
                 continue
+            fingerprints.add(results.get("dataset_fingerprint", "not recorded"))
             if method == "modip":
                 finals.setdefault(BC_LABEL, []).append(results["bc"]["metric"])
             for label, key in METHODS[method].curves:
@@ -327,15 +390,16 @@ def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
                 for entry in results["history"]:
                     if key in entry:
                         points.setdefault(entry["env_steps"], []).append(entry[key])
-    return {"finals": finals, "last_evals": lasts, "wall_time_s": wall}, curves, missing
+    rows = {"finals": finals, "last_evals": lasts, "wall_time_s": wall}
+    return {**rows, "dataset_fingerprints": sorted(fingerprints)}, curves, missing
 
 
 def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) -> Path:
     """``table.md``: mean ± sample std over seeds of each method's final metric and of its
     per-seed mean over the last ``last_evals`` evaluations."""
     lines = [
-        f"{cfg.task} on `{cfg.dataset}`, {cfg.total_steps} online env steps, "
-        f"{cfg.eval_episodes} evaluation episodes per seed",
+        f"{cfg.task} on `{cfg.dataset}` (fingerprint {', '.join(rows['dataset_fingerprints'])}), "
+        f"{cfg.total_steps} online env steps, {cfg.eval_episodes} evaluation episodes per seed",
         "",
         f"| method | final {metric} (mean ± std) | mean of the last {cfg.last_evals} "
         "evaluations (mean ± std) | seeds | wall time per run (min) |",
@@ -419,7 +483,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"compare: error: {err}", file=sys.stderr)
         return 2
     os.makedirs(cfg.grid_dir, exist_ok=True)
-    failed = run_grid(cfg) if cfg.mode == "run" else []
+    try:
+        failed = run_grid(cfg) if cfg.mode == "run" else []
+    except ValueError as err:  # the data: missing, unreadable (DatasetError) or not the grid's
+        print(f"compare: error: {err}", file=sys.stderr)
+        return 2
     missing = report(cfg)
     return 1 if failed or missing else 0
 

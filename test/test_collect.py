@@ -14,7 +14,12 @@ import torch
 
 from torchrl_modip.collect import collect, main
 from torchrl_modip.data.errors import DatasetError
-from torchrl_modip.data.loaders import check_dataset_matches_env, load_minari, minari_root
+from torchrl_modip.data.loaders import (
+    check_dataset_matches_env,
+    dataset_fingerprint,
+    load_minari,
+    minari_root,
+)
 from torchrl_modip.envs import make_env
 from torchrl_modip.training import TrainConfig, save_checkpoint
 
@@ -28,6 +33,10 @@ def test_collect_command_end_to_end(tmp_path):
     assert str(tmp_path / dataset_id) in result.stdout
 
     td = load_minari(dataset_id, root=tmp_path)
+    # The summary line: read back, with the episode returns and the data's fingerprint.
+    returns = [float(td["next", "reward"][td["episode"].flatten() == i].sum()) for i in (0, 1)]
+    assert f"return {sum(returns) / 2:.1f} mean" in result.stdout
+    assert f"fingerprint {dataset_fingerprint(td)}" in result.stdout
     env = make_env("hopper")
     check_dataset_matches_env(td, env)
     env.close()
@@ -49,10 +58,13 @@ def test_seeded_reproducible_and_overwrite(tmp_path):
     collect("hopper", "test/hopper/b-v0", 2, seed=3, root=tmp_path)
     a, b = (load_minari(f"test/hopper/{n}-v0", root=tmp_path) for n in "ab")
     assert (a == b).all()
+    assert dataset_fingerprint(a) == dataset_fingerprint(b)
     with pytest.raises(DatasetError, match="already exists.*overwrite=true"):
         collect("hopper", "test/hopper/a-v0", 1, root=tmp_path)
     assert collect("hopper", "test/hopper/a-v0", 1, seed=4, root=tmp_path, overwrite=True) == first
-    assert load_minari("test/hopper/a-v0", root=tmp_path)["episode"].unique().tolist() == [0]
+    c = load_minari("test/hopper/a-v0", root=tmp_path)
+    assert c["episode"].unique().tolist() == [0]
+    assert dataset_fingerprint(c) != dataset_fingerprint(a)
 
 
 def test_kitchen_keeps_minari_dict_layout_and_env_observation(tmp_path):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -21,6 +22,7 @@ from torch import nn
 
 from torchrl_modip.baselines import make_replay_buffer, rlpd
 from torchrl_modip.collect import collect
+from torchrl_modip.data import dataset_fingerprint, load_minari
 from torchrl_modip.runtime import RunStopped
 from torchrl_modip.train import compose
 from torchrl_modip.training.config import TrainConfig
@@ -171,7 +173,7 @@ def test_rlpd_stops_on_sigterm_with_a_checkpoint_and_resumes(minari_root, tmp_pa
     assert results["updates"] == 200 - 50 and _log_steps(run_dir) == [0, 100, 200]
 
 
-def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
+def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     grid = {
         "task": "hopper",
         "dataset": DATASET,
@@ -184,11 +186,14 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
         "modip": MODIP_TINY,
         "rlpd": ["hidden=[16,16]", "batch_size=8", "utd=1", "warmup=20", "num_qvalue_nets=3"],
         "grid_dir": str(tmp_path / "grid"),
+        "results_dir": str(tmp_path / "kept"),
     }
     path = tmp_path / "grid.yaml"
     path.write_text(yaml.safe_dump(grid))
     assert compare.main([f"grid={path}"]) == 0
     table = (tmp_path / "grid" / "table.md").read_text()
+    fingerprint = dataset_fingerprint(load_minari(DATASET, root=minari_root))
+    assert f"(fingerprint {fingerprint})" in table.splitlines()[0]
     labels = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
     expected = [compare.BC_LABEL, "MODIP (planner)", "MODIP (policy only)"]
     expected += ["BC continued (policy only)", "MODIP, no distillation (planner)"]
@@ -217,6 +222,23 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path):
     assert compare.main([f"grid={path}", "mode=report", "seeds=[0,1]"]) == 1  # s1 missing
     assert "Not finished (left out): modip-s1" in (tmp_path / "grid" / "table.md").read_text()
     assert mtimes == {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
+
+    # Another machine: the run directories are gone, the kept results (stamped) finish the grid.
+    kept = {r: json.loads((tmp_path / "kept" / f"{r}.json").read_text()) for r in runs}
+    assert {k["dataset_fingerprint"] for k in kept.values()} == {fingerprint}
+    assert kept["modip-s0"]["history"] == curves
+    shutil.rmtree(tmp_path / "grid")
+    assert compare.main([f"grid={path}"]) == 0
+    assert sorted(p.name for p in (tmp_path / "grid").iterdir() if p.is_dir()) == []
+    assert (tmp_path / "grid" / "table.md").read_text() == table
+    # Other data than the kept results were made on: refused before any run, by name.
+    assert compare.main([f"grid={path}", "dataset_fingerprint=0123456789abcdef"]) == 2
+    assert "0123456789abcdef" in capsys.readouterr().err
+    stamped = tmp_path / "kept" / "rlpd-s0.json"
+    stamped.write_text(json.dumps({**kept["rlpd-s0"], "dataset_fingerprint": "other"}))
+    assert compare.main([f"grid={path}"]) == 2
+    err = capsys.readouterr().err
+    assert str(stamped) in err and fingerprint in err and len(err.strip().splitlines()) == 1
 
 
 def _processes_naming(text: str) -> list[int]:

@@ -21,6 +21,7 @@ from torchrl_modip.data.loaders import (
     ACTION_ATOL,
     MINARI_ROOT_ENV,
     check_dataset_matches_env,
+    dataset_fingerprint,
     load_d4rl_hdf5,
     load_minari,
     load_robomimic_hdf5,
@@ -194,6 +195,27 @@ def test_d4rl_with_next_observations(tmp_path):
     assert td["next", "terminated"][:, 0].nonzero().flatten().tolist() == [3]
     assert td["next", "truncated"][:, 0].nonzero().flatten().tolist() == [8, 11]
     assert td["next", "done"][:, 0].nonzero().flatten().tolist() == [3, 8, 11]
+
+
+def test_fingerprint_names_the_content_not_the_file(tmp_path):
+    """Two files with the same arrays share a fingerprint; one changed value, one flag or a
+    dtype changes it; the order keys were inserted in does not."""
+    arrays = _d4rl_arrays()
+    a = load_d4rl_hdf5(_write_hdf5(tmp_path / "a.hdf5", arrays))
+    b = load_d4rl_hdf5(_write_hdf5(tmp_path / "b.hdf5", arrays))
+    assert dataset_fingerprint(a) == dataset_fingerprint(b)
+    assert len(dataset_fingerprint(a)) == 16
+    reordered = TensorDict({k: a.get(k) for k in reversed(list(a.keys())) if k != "next"}, [12])
+    reordered["next"] = a["next"]
+    assert dataset_fingerprint(reordered) == dataset_fingerprint(a)
+    for change in (
+        lambda td: td["action"][5].add_(1e-6),
+        lambda td: td["next", "terminated"][0].logical_not_(),
+        lambda td: td.set("episode", td["episode"].int()),
+    ):
+        other = a.clone()
+        change(other)
+        assert dataset_fingerprint(other) != dataset_fingerprint(a)
 
 
 def test_d4rl_without_next_observations_keeps_terminations(tmp_path):

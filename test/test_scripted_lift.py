@@ -13,7 +13,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from torchrl_modip.data import check_dataset_matches_env, load_robomimic_hdf5
+from torchrl_modip.data import check_dataset_matches_env, dataset_fingerprint, load_robomimic_hdf5
 from torchrl_modip.data.scripted_lift import ScriptedLiftPolicy, main
 from torchrl_modip.envs import make_env, make_gym_env
 from torchrl_modip.training import TrainConfig, load_task_dataset
@@ -41,6 +41,7 @@ def test_two_demos_load_as_the_lift_task_dataset(tmp_path, capsys):
     assert [p.name for p in tmp_path.iterdir()] == ["lift.hdf5"]  # no temporary file left
 
     td = load_robomimic_hdf5(path)
+    assert summary["fingerprint"] == dataset_fingerprint(td)
     env = make_env("lift")
     check_dataset_matches_env(td, env)  # the task's observation and action sizes
     env.close()

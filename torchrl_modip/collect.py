@@ -52,7 +52,13 @@ from tqdm import tqdm
 
 from torchrl_modip.cli import boolean, parse_key_values
 from torchrl_modip.data.errors import DatasetError
-from torchrl_modip.data.loaders import flat_observation, minari_root, parse_minari_id
+from torchrl_modip.data.loaders import (
+    dataset_fingerprint,
+    flat_observation,
+    load_minari,
+    minari_root,
+    parse_minari_id,
+)
 from torchrl_modip.envs import make_gym_env
 from torchrl_modip.runtime import keep_freed_memory
 
@@ -228,7 +234,7 @@ def collect(
                 )
         finally:
             collector.close()
-    print(f"wrote {episodes} episodes ({steps} steps) of {task} to {path} (id {dataset_id})")
+    print(_summary(task, dataset_id, path, root))
     return path
 
 
@@ -303,8 +309,21 @@ def collect_replay(
                 f"{len(episodes)} episodes, {len(transitions)} steps of {task}",
             )
     env.close()
-    print(f"wrote {len(episodes)} episodes ({len(transitions)} steps) of {task} to {path}")
+    print(_summary(task, dataset_id, path, root))
     return path
+
+
+def _summary(task: str, dataset_id: str, path: Path, root: str | Path | None) -> str:
+    """What was written, read back as a run will read it: size, episode returns and the
+    fingerprint that results made on these data carry (``dataset_fingerprint``)."""
+    td = load_minari(dataset_id, root=root)
+    ids, episode = td["episode"].flatten().unique(return_inverse=True)
+    returns = torch.zeros(len(ids)).index_add_(0, episode, td["next", "reward"].flatten())
+    return (
+        f"wrote {len(returns)} episodes ({len(td)} steps) of {task} to {path} (id {dataset_id}): "
+        f"return {returns.mean():.1f} mean ({returns.min():.1f}, {returns.max():.1f}), "
+        f"fingerprint {dataset_fingerprint(td)}"
+    )
 
 
 _ARGS: dict[str, Callable[[str], object]] = {

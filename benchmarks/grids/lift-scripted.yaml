@@ -3,6 +3,10 @@
 task: lift
 dataset: datasets/lift_scripted10.hdf5
 grid_dir: runs/compare/lift-scripted
+# Finished runs' results (committed) and the data they are on: the scripted_lift command of the
+# README prints this fingerprint (its recording is deterministic).
+results_dir: benchmarks/results/lift-scripted
+dataset_fingerprint: 07d6e5fcf625ae98
 # 5k online env steps (the issue fixes 20k for the dense tasks only): 3 seeds of every method fit
 # one session on this 2-core machine (README "Scripted Lift"). Demos succeed in 25-45 steps.
 total_steps: 5000

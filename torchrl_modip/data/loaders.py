@@ -16,6 +16,7 @@ all-zero tensors when converting local datasets.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 from collections.abc import Iterator, Mapping, Sequence
@@ -29,7 +30,7 @@ import torch
 from gymnasium import spaces
 from minari.dataset.minari_dataset import parse_dataset_id
 from minari.storage import get_dataset_path
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 from torchrl_modip.data.errors import DatasetError
 
@@ -442,6 +443,21 @@ def load_robomimic_hdf5(
 
 
 # ----------------------------------------------------------------------------------------------
+
+
+def dataset_fingerprint(td: TensorDictBase) -> str:
+    """A short hash (16 hex digits) of a dataset's content: every tensor, by key, with its shape
+    and dtype. Equal for equal data whatever file, format or machine it came from, so a result
+    can name the data it was made on (a recording that differs by one value differs here)."""
+    digest = hashlib.sha256()
+    for key in sorted(td.keys(include_nested=True, leaves_only=True), key=str):
+        value = td.get(key)
+        if not isinstance(value, torch.Tensor):
+            continue
+        value = value.detach().cpu().contiguous()
+        digest.update(f"{key}|{tuple(value.shape)}|{value.dtype}|".encode())
+        digest.update(value.numpy().tobytes())
+    return digest.hexdigest()[:16]
 
 
 def check_dataset_matches_env(td: TensorDict, env, *, name: str = "dataset") -> None:

@@ -36,6 +36,7 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from torchrl_modip.cli import boolean, parse_key_values, positive_int, run_main
+from torchrl_modip.data.loaders import dataset_fingerprint, load_robomimic_hdf5
 from torchrl_modip.envs import make_gym_env, obs_layout
 
 USAGE = (
@@ -256,6 +257,7 @@ def record(
         "samples": total,
         "attempts": attempts,
         "success_rate": successes / attempts,
+        "fingerprint": dataset_fingerprint(load_robomimic_hdf5(out)),  # what results will name
     }
 
 
