@@ -38,7 +38,8 @@ What it does: each (method, seed) is one subprocess with its own run directory
   from the ``modip`` run's model stage of the same seed (``init_from``) when that exists, so
   both share one pretraining (and the same BC);
 - ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP prior, paper
-  Table 2), reported by its planner;
+  Table 2), reported by its planner; it starts from the ``modip`` run's model stage too (the
+  model stage never calls the actor), so only the prior differs;
 - ``rlpd`` is ``python -m torchrl_modip.baselines.rlpd``.
 
 Every method gets the same data (never downloaded, never a recorded fallback), budget, episode
@@ -101,7 +102,10 @@ METHODS = {
         (("BC continued (policy only)", "policy"), ("MODIP, no distillation (planner)", "planner")),
         pretrained_by="modip",  # the same world model, critic and BC start as MODIP's run
     ),
-    "prior_mlp": Method("modip", "prior_mlp", (("MLP prior (planner)", "planner"),)),
+    # The same world model and critic as MODIP's run, a Gaussian MLP prior in place of the DP.
+    "prior_mlp": Method(
+        "modip", "prior_mlp", (("MLP prior (planner)", "planner"),), pretrained_by="modip"
+    ),
     "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
 }
 BC_LABEL = "BC (pretrained DP)"

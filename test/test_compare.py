@@ -205,10 +205,11 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     assert float(final.split("±")[0]) == pytest.approx(curves[-1]["planner"], abs=1e-3)
     mean = (curves[-1]["planner"] + curves[-2]["planner"]) / 2
     assert float(last.split("±")[0]) == pytest.approx(mean, abs=1e-3)
-    # The control started from MODIP's model stage: the same BC.
+    # The control and the MLP prior started from MODIP's model stage (the control: the same BC).
     control = tmp_path / "grid" / "bc_continued-s0"
     shared = tmp_path / "grid" / "modip-s0" / "checkpoints" / "pretrained_model.pt"
-    assert yaml.safe_load((control / "config.yaml").read_text())["init_from"] == str(shared)
+    for run in (control, tmp_path / "grid" / "prior_mlp-s0"):
+        assert yaml.safe_load((run / "config.yaml").read_text())["init_from"] == str(shared)
     history = json.loads((control / "results.json").read_text())["history"]
     assert history[0]["policy"] == curves[0]["policy"]
     assert (tmp_path / "grid" / "hopper.png").stat().st_size > 0

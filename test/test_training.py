@@ -23,7 +23,7 @@ from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
 from torchrl_modip.envs import TASKS
 from torchrl_modip.evaluate import parse_args as evaluate_args
 from torchrl_modip.evaluate import run as evaluate_run
-from torchrl_modip.modules import get_chunk_policy
+from torchrl_modip.modules import GaussianChunkPolicy, get_chunk_policy
 from torchrl_modip.nn import Mish
 from torchrl_modip.objectives import MODIPLoss
 from torchrl_modip.planners import DPGuidedMPPIPlanner
@@ -579,6 +579,22 @@ def test_init_from_shares_the_model_stage(minari_root, tmp_path):
     for key, value in trainer.agent.world_model.state_dict().items():
         assert torch.equal(value, start[key]), key
     assert trainer.train()["history"][0]["policy"] != done["history"][0]["policy"]
+
+    # The MLP prior (Table 2) from the DP run's model stage: the same world model and critic
+    # (the model stage never calls the actor), a fresh Gaussian actor, a whole run.
+    prior = MODIPTrainer(
+        same.replace(
+            run_dir=str(tmp_path / "prior"), ablation="prior_mlp", **{"policy.kind": "gaussian"}
+        )
+    )
+    assert isinstance(get_chunk_policy(prior.agent.actor), GaussianChunkPolicy)
+    shared = load_agent(pretrained)[0]
+    for name in ("world_model", "critic"):
+        start = getattr(shared, name).state_dict()
+        for key, value in getattr(prior.agent, name).state_dict().items():
+            assert torch.equal(value, start[key]), (name, key)
+    assert prior.state.stage == "bc" and prior.state.timings["model_pretrain_s"] > 0
+    assert prior.train()["env_steps"] == first.online.total_steps
 
     with pytest.raises(ConfigError, match=r"model\.latent_dim \(20 -> 24\)"):
         MODIPTrainer(same.replace(run_dir=str(tmp_path / "bad"), **{"model.latent_dim": 24}))

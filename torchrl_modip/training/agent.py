@@ -202,8 +202,12 @@ class MODIPAgent(nn.Module):
         return state
 
     def load_agent_state(self, state: dict) -> None:
+        """Load :meth:`agent_state`; without ``"actor"`` (a model stage of another prior) the
+        actor keeps its initialisation."""
         self.world_model.load_state_dict(state["world_model"])
         self.critic.load_state_dict(state["critic"])
+        if "actor" not in state:
+            return
         self.actor.load_state_dict(state["actor"])
         if "bc_actor" in state:
             if "bc_encoder" not in state:

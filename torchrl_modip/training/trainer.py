@@ -99,6 +99,7 @@ AFTER_MODEL_STAGE = (
     "offline.log_every",
     "offline.checkpoint_every",
     "policy.ema_decay",
+    "policy.kind",  # the model stage never calls the actor: the MLP prior shares MODIP's
     "planner",
     "schedule",
     "online",
@@ -668,10 +669,17 @@ class MODIPTrainer:
         return results
 
     def _load(self, ckpt: dict) -> None:
-        self.agent.load_agent_state(ckpt["agent"])
+        agent_state = ckpt["agent"]
+        other_actor = (
+            TrainConfig.from_checkpoint(ckpt["config"]).policy.kind != self.cfg.policy.kind
+        )
+        if other_actor:  # init_from a model stage with another prior: its actor is not this one
+            agent_state = {k: agent_state[k] for k in ("world_model", "critic")}
+        self.agent.load_agent_state(agent_state)
         self.model_loss.load_state_dict(ckpt["model_loss"])
         self.model_optim.load_state_dict(ckpt["model_optim"])
-        self.policy_optim.load_state_dict(ckpt["policy_optim"])
+        if not other_actor:
+            self.policy_optim.load_state_dict(ckpt["policy_optim"])
         saved = dict(ckpt["state"])
         # Checkpoints from before the loop kept "next ..." counters; episode ids are the buffer's.
         ckpt["buffer"].setdefault("next_episode", saved.get("next_episode", 0))
