@@ -401,8 +401,9 @@ def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
 def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) -> Path:
     """``table.md``: mean ± sample std over seeds of each method's final metric and of its
     per-seed mean over the last ``last_evals`` evaluations."""
+    data = f" (fingerprint {', '.join(rows['dataset_fingerprints'])})" if rows["finals"] else ""
     lines = [
-        f"{cfg.task} on `{cfg.dataset}` (fingerprint {', '.join(rows['dataset_fingerprints'])}), "
+        f"{cfg.task} on `{cfg.dataset}`{data}, "
         f"{cfg.total_steps} online env steps, {cfg.eval_episodes} evaluation episodes per seed",
         "",
         f"| method | final {metric} (mean ± std) | mean of the last {cfg.last_evals} "
