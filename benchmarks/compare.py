@@ -72,7 +72,7 @@ import yaml
 from torchrl_modip.baselines.rlpd import default_task
 from torchrl_modip.data import dataset_fingerprint
 from torchrl_modip.training.config import TaskConfig
-from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT
+from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT, write_json
 from torchrl_modip.training.tasks import load_task_dataset
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -291,17 +291,14 @@ def grid_fingerprint(cfg: GridConfig) -> str:
     return found
 
 
-def archive(cfg: GridConfig, method: str, seed: int, fingerprint: str) -> None:
-    """Keep a finished run's results in ``results_dir``, stamped with its data's fingerprint
-    (atomically: an interrupted copy leaves the previous one)."""
+def archive(cfg: GridConfig, method: str, seed: int, results: dict, fingerprint: str) -> None:
+    """Keep a finished run's results in ``results_dir`` (once), stamped with its data's
+    fingerprint (atomically: an interrupted copy leaves the previous one)."""
     path = cfg.archived(method, seed)
     if path is None or path.is_file():
         return
-    results = read_results(cfg, method, seed)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps({**results, "dataset_fingerprint": fingerprint}, indent=2))
-    os.replace(tmp, path)
+    write_json(path, {**results, "dataset_fingerprint": fingerprint})
     print(f"compare: {method}-s{seed} kept in {path}")
 
 
@@ -314,9 +311,10 @@ def run_grid(cfg: GridConfig) -> list[str]:
     for method in cfg.methods:
         for seed in cfg.seeds:
             name = f"{method}-s{seed}"
-            if read_results(cfg, method, seed) is not None:
+            results = read_results(cfg, method, seed)
+            if results is not None:
                 print(f"compare: {name} finished, skipped")
-                archive(cfg, method, seed, fingerprint)
+                archive(cfg, method, seed, results, fingerprint)
                 continue
             run_dir = cfg.run_dir(method, seed)
             run_dir.mkdir(parents=True, exist_ok=True)
@@ -326,11 +324,12 @@ def run_grid(cfg: GridConfig) -> list[str]:
             if stopped:
                 print(f"compare: stopped by SIGTERM during {name}; rerun the command to resume")
                 return [*failed, name]
-            if code or read_results(cfg, method, seed) is None:
+            results = read_results(cfg, method, seed)
+            if code or results is None:
                 print(f"compare: {name} failed (exit {code}), see its grid.log")
                 failed.append(name)
             else:
-                archive(cfg, method, seed, fingerprint)
+                archive(cfg, method, seed, results, fingerprint)
     return failed
 
 

@@ -165,13 +165,17 @@ def _rewrite_csv(logger: Logger, state: dict) -> None:
         path.write_text("".join(f"{step},{float(value)}\n" for step, value in rows))
 
 
-def write_results(run_dir: Path, results: dict) -> Path:
-    """``results.json``, written atomically like the checkpoints."""
-    path = run_dir / "results.json"
-    tmp = path.with_name(".results.json.tmp")
-    tmp.write_text(json.dumps(results, indent=2))
+def write_json(path: Path, data: dict) -> Path:
+    """``data`` as JSON at ``path``, atomically: an interrupted write leaves the previous file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
     os.replace(tmp, path)
     return path
+
+
+def write_results(run_dir: Path, results: dict) -> Path:
+    """``results.json``, written atomically like the checkpoints."""
+    return write_json(run_dir / "results.json", results)
 
 
 def plot_learning_curve(run_dir: Path, history: list[dict], bc: dict | None, metric: str) -> Path:
