@@ -7,6 +7,8 @@ planner:
   # score actions it never took above its own: with the preset's 112 Gaussian candidates of
   # 128 the planner falls within 25 steps (remade hopper-medium: return 1.7 against 1,193.3
   # for the DP alone; docs/evidence.md "Why every candidate comes from the DP").
+  # With no Gaussian candidates left, iterations after the first rescore the same draws and
+  # change nothing: the plan is the weighted mean (or one, per planner.readout) of the K best.
   num_prior_samples: ${planner.num_samples}
 schedule:
   # The paper's shares (App. D): half of each batch stays offline. Both ramps span the whole
