@@ -4,7 +4,8 @@
 # which acts at a third of BC there at online step 0 (docs/evidence.md "Halfcheetah-medium at
 # online step 0"). Same data, seeds, budget and evaluation, so the same model stage and BC as the
 # default grid's run of each seed (the read-out only acts online; compare the BC numbers). The
-# control's DP and the baselines never learn from MODIP's planner: their rows are the default grid's.
+# control's DP and the baselines never learn from MODIP's planner: their rows are the default
+# grid's.
 task: halfcheetah
 dataset: local/halfcheetah/medium-v0
 grid_dir: runs/compare/halfcheetah-medium-sample
