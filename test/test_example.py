@@ -226,6 +226,8 @@ def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
         )
         assert -1.0 <= report[terminal]["spearman"] <= 1.0
     assert report["rewards"]["target"] == pytest.approx(report["dp_return"]["mean"], rel=1e-9)
+    for part in ("rewards", "terminal_vs_reached"):
+        assert -1.0 <= report[part]["pearson_within"] <= 1.0
     assert report["gain_best"]["mean"] >= max(report["value"]["gain_top"]["mean"], 0.0)
     assert diagnose_planner.main([ckpt, "visit=nope"]) == 2
 

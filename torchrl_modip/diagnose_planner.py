@@ -24,7 +24,7 @@ over candidates, i.e. one draw of the DP), ``gain_plan`` (the same for the plann
 ``gain_best``: the best candidate's (an upper bound, biased up by the rollouts' noise) and
 ``noise``/``spread``: the rollouts' standard error against the candidates' spread. Per part of
 Eq. (6): the H-step rewards imagined vs executed, and the terminal ``V(z_H)`` imagined vs
-``V(h(s_H))`` at the reached state vs the tail's return.
+``V(h(s_H))`` at the reached state vs the tail's return (Pearson pooled, and within a state).
 """
 
 from __future__ import annotations
@@ -215,14 +215,12 @@ def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
     )
     out["spread"] = float(np.mean([g.mean(1).std() for g in candidates]))
     out["dp_return"] = _mean_se([r["total"][:n].mean() for r in results])
-    # Eq. (6) part by part, pooled over states and candidates (true parts averaged over repeats)
-    imagined_r = np.concatenate([r["scores"]["none"] for r in results])
-    imagined_v = np.concatenate(
-        [(r["scores"]["value"] - r["scores"]["none"]) / gamma_h for r in results]
-    )
-    true_r = np.concatenate([r["true"]["head"][:n].mean(1) for r in results])
-    reached_v = np.concatenate([r["true"]["v_reached"][:n].mean(1) for r in results])
-    tail = np.concatenate([r["true"]["tail"][:n].mean(1) for r in results])
+    # Eq. (6) part by part (true parts averaged over repeats), per state
+    imagined_r = [r["scores"]["none"] for r in results]
+    imagined_v = [(r["scores"]["value"] - r["scores"]["none"]) / gamma_h for r in results]
+    true_r = [r["true"]["head"][:n].mean(1) for r in results]
+    reached_v = [r["true"]["v_reached"][:n].mean(1) for r in results]
+    tail = [r["true"]["tail"][:n].mean(1) for r in results]
     out["rewards"] = _compare(imagined_r, true_r)
     out["terminal_vs_reached"] = _compare(imagined_v, reached_v)
     out["terminal_vs_tail"] = _compare(imagined_v, tail)
@@ -236,11 +234,17 @@ def _mean_se(values: Sequence[float]) -> dict[str, float]:
     return {"mean": float(x.mean()), "se": float(x.std(ddof=1) / np.sqrt(len(x)))}
 
 
-def _compare(estimate: np.ndarray, target: np.ndarray) -> dict[str, float]:
+def _compare(estimate: list[np.ndarray], target: list[np.ndarray]) -> dict[str, float]:
+    """Means and Pearson pooled over states and candidates, and ``pearson_within`` (within a
+    state, averaged over states): the pooled one is mostly the states' differences, the
+    within-state one is what ranking one state's candidates needs."""
+    within = [pearson(e, t) for e, t in zip(estimate, target)]
+    estimate, target = np.concatenate(estimate), np.concatenate(target)
     return {
         "estimate": float(estimate.mean()),
         "target": float(target.mean()),
         "pearson": pearson(estimate, target),
+        "pearson_within": float(np.nanmean(within)) if not np.isnan(within).all() else float("nan"),
     }
 
 
