@@ -232,6 +232,17 @@ def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
     assert diagnose_planner.main([ckpt, "visit=nope"]) == 2
 
 
+def test_within_state_correlation_is_not_the_pooled_one():
+    """Within each state the estimate follows the target, across states the levels oppose:
+    the pooled Pearson is negative, the within-state one (what ranking needs) is 1."""
+    estimate = [np.array([0.0, 1.0, 2.0]), np.array([10.0, 11.0, 12.0])]
+    target = [np.array([10.0, 11.0, 12.0]), np.array([0.0, 1.0, 2.0])]
+    parts = diagnose_planner._compare(estimate, target)
+    assert parts["pearson_within"] == pytest.approx(1.0)
+    assert parts["pearson"] < -0.9
+    assert parts["estimate"] == pytest.approx(6.0) and parts["target"] == pytest.approx(6.0)
+
+
 def test_correlations_are_nan_on_constant_input_and_rank_ties_by_their_mean():
     x = np.array([1.0, 2.0, 2.0, 3.0])
     assert math.isnan(diagnose.pearson(np.ones(4), x))
