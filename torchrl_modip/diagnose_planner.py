@@ -200,7 +200,7 @@ def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
             for e in _ELITES:
                 plan[e].append(r["total"][n + _PLANS.index((t, e))].mean() - g.mean())
         out[t] = {
-            "spearman": float(np.nanmean(rho)),
+            "spearman": _over_states(rho),
             "gain_top": _mean_se(top),
             "gain_plan": _mean_se(plan["configured"]),
             "gain_plan_all_elites": _mean_se(plan["all"]),
@@ -229,6 +229,12 @@ def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
     return out
 
 
+def _over_states(correlations: Sequence[float]) -> float:
+    """A per-state correlation averaged over the states where it is defined (NaN if none)."""
+    x = np.asarray(correlations, dtype=float)
+    return float(x[~np.isnan(x)].mean()) if not np.isnan(x).all() else float("nan")
+
+
 def _mean_se(values: Sequence[float]) -> dict[str, float]:
     x = np.asarray(values, dtype=float)
     return {"mean": float(x.mean()), "se": float(x.std(ddof=1) / np.sqrt(len(x)))}
@@ -244,7 +250,7 @@ def _compare(estimate: list[np.ndarray], target: list[np.ndarray]) -> dict[str, 
         "estimate": float(estimate.mean()),
         "target": float(target.mean()),
         "pearson": pearson(estimate, target),
-        "pearson_within": float(np.nanmean(within)) if not np.isnan(within).all() else float("nan"),
+        "pearson_within": _over_states(within),
     }
 
 
