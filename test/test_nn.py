@@ -5,6 +5,7 @@ import torch
 from torch import nn
 
 from torchrl_modip.nn import (
+    Float32Linear,
     LNResNet,
     Mish,
     NormedLinear,
@@ -40,7 +41,7 @@ def test_normed_linear(layer_norm):
 
 def test_mlp_structure_and_out_act():
     plain = mlp(6, [32, 32], 3)
-    assert len(plain) == 3 and type(plain[-1]) is nn.Linear
+    assert len(plain) == 3 and type(plain[-1]) is Float32Linear
     assert all(isinstance(m, NormedLinear) for m in plain[:-1])
     assert plain(torch.randn(5, 6)).shape == (5, 3)
     normed = mlp(6, [32], 10, act=nn.ELU, out_act=SimNorm(5))
@@ -95,3 +96,17 @@ def test_mish_matches_aten_values_and_gradients(dtype):
         torch.testing.assert_close(mish(x), nn.functional.mish(x), **tol)
     assert torch.isfinite(y).all() and torch.isfinite(ours.grad).all()
     assert isinstance(mlp(3, [4], 2)[0].act, Mish)  # the default activation of our MLPs
+
+
+def test_float32_linear_under_autocast():
+    """The heads' output layer: float32 output and gradients under bfloat16 autocast, the plain
+    Linear's values outside it."""
+    torch.manual_seed(0)
+    layer, x = Float32Linear(8, 1), torch.randn(4, 8)
+    torch.testing.assert_close(layer(x), nn.functional.linear(x, layer.weight, layer.bias))
+    with torch.autocast("cpu", torch.bfloat16):
+        hidden = nn.functional.linear(x, torch.eye(8))  # bfloat16, as a hidden layer's output
+        y = layer(hidden)
+    assert hidden.dtype == torch.bfloat16 and y.dtype == torch.float32
+    y.sum().backward()
+    assert layer.weight.grad.dtype == torch.float32 and layer.weight.grad.abs().sum() > 0

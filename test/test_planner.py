@@ -511,6 +511,28 @@ def test_fused_evaluator_matches_modules_and_follows_updates(sparse_reward):
             critic.v_nets[0][0].bias.add_(0.3)
 
 
+def test_bfloat16_keeps_rewards_and_values_in_float32():
+    """Under bfloat16 the heads' output layers run in float32, in the modules and the fused
+    evaluator: a V of ~400 in bfloat16 is a multiple of 2, coarser than its spread over states."""
+    wm, critic, _ = _small_modules()
+    with torch.no_grad():
+        for head, level in [(wm.reward_head, 5.0), *((v, 400.0) for v in critic.v_nets)]:
+            head[-1].weight.mul_(10.0)
+            head[-1].bias.fill_(level)
+    z, a = wm.encode(torch.randn(256, 17)), torch.rand(1, 256, 6) * 2 - 1
+    fused = FusedLatentRollout(wm, critic, dtype=torch.bfloat16)
+    with torch.no_grad():
+        value, reward = critic.value(z).squeeze(-1), wm.reward(z, a[0]).squeeze(-1)
+        with torch.autocast("cpu", torch.bfloat16):
+            amp = critic.value(z).squeeze(-1), wm.reward(z, a[0]).squeeze(-1)
+        fused_out = fused.value(z).squeeze(-1), fused.rollout(z, a)[0][0]
+    assert 0.05 < value.std() < 1.0  # finer than bfloat16's step at 400
+    for amp_value, amp_reward in (amp, fused_out):
+        assert amp_value.dtype == amp_reward.dtype == torch.float32
+        assert (amp_value - value).abs().max() < 0.1 * value.std()
+        assert (amp_reward - reward).abs().max() < 0.1 * reward.std()
+
+
 def _assert_compiled_plans_like_eager(make, obs):
     eager, compiled = make(), make(compile=True)
     torch.manual_seed(0)

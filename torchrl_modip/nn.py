@@ -1,6 +1,7 @@
 """Network building blocks shared by every MODIP component (TD-MPC2 ``common/layers.py`` style).
 
-One definition each: :class:`SimNorm`, :class:`NormedLinear`, :func:`mlp`, :class:`LNResNet`
+One definition each: :class:`SimNorm`, :class:`NormedLinear`, :class:`Float32Linear`, :func:`mlp`,
+:class:`LNResNet`
 (the IDQL denoiser trunk), :class:`SinusoidalPosEmb` (diffusion-step embedding) and
 :class:`Mish` (the activation of the world model and the DP, with a faster CPU kernel).
 """
@@ -18,6 +19,7 @@ __all__ = [
     "mish",
     "SimNorm",
     "NormedLinear",
+    "Float32Linear",
     "mlp",
     "zero_init_",
     "LNResNet",
@@ -112,6 +114,20 @@ class NormedLinear(nn.Linear):
         return self.act(self.ln(self.dropout(super().forward(x))))
 
 
+class Float32Linear(nn.Linear):
+    """A Linear evaluated in float32, also under bfloat16 autocast: the output layer of heads.
+
+    Why: rewards, Q and V come out of these layers, and bfloat16 keeps 8 significant bits: a
+    value of 256-512 is rounded to a multiple of 2, coarser than what separates one state's
+    candidate plans or one TD target from the next. Hidden layers stay in the autocast dtype;
+    this layer is one small matmul.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        with torch.autocast(x.device.type, enabled=False):
+            return F.linear(x.float(), self.weight.float(), self.bias.float())
+
+
 def mlp(
     in_dim: int,
     hidden_dims: list[int],
@@ -124,7 +140,7 @@ def mlp(
 ) -> nn.Sequential:
     """MLP of :class:`NormedLinear` hidden layers (activation class ``act``) and an output layer.
 
-    Without ``out_act`` the output layer is a plain ``nn.Linear``; with it (e.g. ``SimNorm``) the
+    Without ``out_act`` the output layer is a :class:`Float32Linear`; with it (e.g. ``SimNorm``) the
     output layer is a ``NormedLinear`` ending in ``out_act``, as TD-MPC2's encoder and dynamics.
     """
     dims = [in_dim, *hidden_dims]
@@ -133,7 +149,7 @@ def mlp(
         for i, o in zip(dims[:-1], dims[1:])
     ]
     if out_act is None:
-        layers.append(nn.Linear(dims[-1], out_dim))
+        layers.append(Float32Linear(dims[-1], out_dim))
     else:
         layers.append(NormedLinear(dims[-1], out_dim, act=out_act, layer_norm=layer_norm))
     return nn.Sequential(*layers)

@@ -10,7 +10,8 @@ weights and evaluates the same functions with fewer, larger ops:
 - the two heads' hidden layers run as one batched matmul; the critic's two V heads likewise;
 - Mish is :func:`torchrl_modip.nn.mish` (``x tanh(softplus x)`` from one ``exp``), which
   ``torch.compile`` fuses with the LayerNorm into one vectorised pass;
-- optionally in bfloat16 (AMX matmuls) with returns accumulated in float32.
+- optionally in bfloat16 (AMX matmuls), with the heads' :class:`~torchrl_modip.nn.Float32Linear`
+  output layers (rewards, V) in float32 as in the modules, and returns accumulated in float32.
 
 Weights are gathered (stacked, cast) again only when a parameter changes (its version counter or
 storage), so training updates are always seen. Only our own module classes, built from
@@ -27,21 +28,23 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchrl_modip.modules import Critic, LatentWorldModel
-from torchrl_modip.nn import Mish, NormedLinear, SimNorm, mish
+from torchrl_modip.nn import Float32Linear, Mish, NormedLinear, SimNorm, mish
 
 
 @dataclass(frozen=True)
 class _LayerKind:
-    """What follows a Linear: optional LayerNorm (eps) and an activation name."""
+    """What follows a Linear: optional LayerNorm (eps) and an activation name; whether the Linear
+    runs in float32 whatever the compute dtype (:class:`~torchrl_modip.nn.Float32Linear`)."""
 
     layer_norm_eps: float | None
     act: str | None  # "mish" | "elu" | "simnorm" | None
     simnorm_dim: int = 0
+    float32: bool = False
 
 
 def _kind(layer: nn.Module) -> _LayerKind | None:
-    if type(layer) is nn.Linear:
-        return _LayerKind(None, None)
+    if type(layer) in (nn.Linear, Float32Linear):
+        return _LayerKind(None, None, float32=type(layer) is Float32Linear)
     if not isinstance(layer, NormedLinear):
         return None
     ln, act = layer.ln, layer.act
@@ -118,7 +121,8 @@ class _HeadStack:
         return tuple((p._version, p.data_ptr()) for p in self.params)
 
     def gather(self, dtype: torch.dtype) -> list[Tensor]:
-        """Weights in evaluation layout, cast to ``dtype``; four tensors per layer (group).
+        """Weights in evaluation layout, cast to ``dtype`` (float32 for :class:`Float32Linear`
+        layers); four tensors per layer (group).
 
         First layer: the heads side by side, ``[in, heads * width]`` and ``[heads * width]``
         (one matmul for all heads). Later layers: ``[heads, in, out]`` and ``[heads, 1, out]``
@@ -134,18 +138,20 @@ class _HeadStack:
                 groups = [[head[j] for head in self.heads]]
             for group in groups:
                 if j == 0:
-                    out.append(torch.cat([m.weight for m in group]).t().contiguous())
-                    out.append(torch.cat([m.bias for m in group]))
+                    w = torch.cat([m.weight for m in group]).t().contiguous()
+                    b = torch.cat([m.bias for m in group])
                 else:
-                    out.append(torch.stack([m.weight.t() for m in group]))
-                    out.append(torch.stack([m.bias for m in group]).unsqueeze(1))
+                    w = torch.stack([m.weight.t() for m in group])
+                    b = torch.stack([m.bias for m in group]).unsqueeze(1)
                 lns = [getattr(m, "ln", None) for m in group]
                 if all(isinstance(ln, nn.LayerNorm) for ln in lns):
-                    out.append(torch.stack([ln.weight for ln in lns]).unsqueeze(1))
-                    out.append(torch.stack([ln.bias for ln in lns]).unsqueeze(1))
+                    g = torch.stack([ln.weight for ln in lns]).unsqueeze(1)
+                    s = torch.stack([ln.bias for ln in lns]).unsqueeze(1)
                 else:
-                    out += [torch.empty(0), torch.empty(0)]
-        return [t.to(dtype) for t in out]
+                    g, s = torch.empty(0), torch.empty(0)
+                float32 = all(type(m) is Float32Linear for m in group)
+                out += [t.to(torch.float32 if float32 else dtype) for t in (w, b, g, s)]
+        return out
 
     def forward(self, pre: Tensor, weights: list[Tensor]) -> list[Tensor]:
         """From the first layer's output ``[rows, heads * width]`` to each head's output."""
@@ -158,11 +164,12 @@ class _HeadStack:
         last = weights[4 * len(self.kinds) :]
         if self.stack_last:
             w, b, g, s = last
+            h = h.to(w.dtype)
             return list(_apply(_affine(h, w, b), self.last_kinds[0], g, s).unbind(0))
         outs = []
         for i, kind in enumerate(self.last_kinds):
             w, b, g, s = last[4 * i : 4 * i + 4]
-            outs.append(_apply(_affine(h[i : i + 1], w, b), kind, g, s)[0])
+            outs.append(_apply(_affine(h[i : i + 1].to(w.dtype), w, b), kind, g, s)[0])
         return outs
 
 
