@@ -540,6 +540,31 @@ def test_bc_continued_clones_offline_data_only(minari_root, tmp_path):
     assert any(not torch.equal(b, a) for b, a in zip(before, after))  # the DP still trains
 
 
+@pytest.mark.parametrize("policy_step", ["first", "any"])
+def test_policy_trains_on_every_position_of_the_slices(minari_root, tmp_path, policy_step):
+    """``optim.policy_step=any``: the chunk policy's training states come from every position of
+    the ``[B, H]`` slices (so an episode's last H - 1 steps too); ``first``: position 0 only."""
+    trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path, f"optim.policy_step={policy_step}"))
+    wm, seen = trainer.agent.world_model, []
+    encode = wm.encode
+
+    def record(obs):
+        seen.append(obs)
+        return encode(obs)
+
+    wm.encode = record
+    positions = set()
+    for _ in range(5):
+        batch = trainer.buffer.sample(0)
+        seen.clear()
+        trainer._bc_update(batch)
+        hit = (batch.get("observation") == seen[0][:, None]).all(-1)  # [B, H]
+        assert (hit.sum(1) >= 1).all()
+        positions |= set(hit.float().argmax(1).tolist())
+    horizon = batch.shape[1]
+    assert positions == ({0} if policy_step == "first" else set(range(horizon)))
+
+
 def test_resume_continues_to_the_same_final_step(minari_root, tmp_path):
     """In-process resume from a mid-online checkpoint (the SIGKILL test is in test_example)."""
     cfg = hopper_cfg(minari_root, tmp_path, "run_dir=" + str(tmp_path / "run"))

@@ -201,6 +201,11 @@ class OptimConfig:
     does not say (it follows RLPD for the mixing only): ``episode`` (TD-MPC2, episode-uniform)
     or ``transition`` (RLPD, transition-uniform); see ``data.OfflineOnlineBuffer``.
     ``precision``: autocast of the loss forwards (``auto`` as the planner's).
+    ``policy_step``: which step of each ``[B, H]`` slice the chunk policy trains on (BC and
+    distillation). Slices lie inside one episode, so with ``first`` the last H - 1 steps of every
+    episode are never a training state (on 30-step Lift demos: the final lift); ``any`` draws a
+    position per slice, so every step is one (an episode's first and last H - 1 steps with
+    weights 1/H, ..., (H-1)/H of the others').
     """
 
     lr: float = 3e-4  # [D]
@@ -208,6 +213,7 @@ class OptimConfig:
     grad_clip: float = 10.0  # [D]
     sampler: Literal["episode", "transition"] = "episode"  # [TD-MPC2]
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    policy_step: Literal["first", "any"] = "first"
     max_nonfinite: int = 10  # [ours] consecutive non-finite (skipped) updates before a stop
 
 

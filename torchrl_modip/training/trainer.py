@@ -100,6 +100,7 @@ AFTER_MODEL_STAGE = (
     "offline.checkpoint_every",
     "policy.ema_decay",
     "policy.kind",  # the model stage never calls the actor: the MLP prior shares MODIP's
+    "optim.policy_step",  # the model stage never trains the actor either
     "planner",
     "schedule",
     "online",
@@ -501,17 +502,21 @@ class MODIPTrainer:
         return metrics
 
     def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
-        """One chunk-policy step on the first step of each slice, conditioned on ``h(s)`` (and
-        ``s``, per ``policy.condition``); the frozen BC policy of the regulariser reads its own
-        frozen encoder's ``h_BC(s)``, or its targets come stored with the steps."""
-        first = batch[:, 0]
-        obs = first.get("observation")
-        td = TensorDict({"action_chunk": first.get("action_chunk")}, batch_size=first.batch_size)
+        """One chunk-policy step on one step of each slice (``optim.policy_step``), conditioned
+        on ``h(s)`` (and ``s``, per ``policy.condition``); the frozen BC policy of the regulariser
+        reads its own frozen encoder's ``h_BC(s)``, or its targets come stored with the steps."""
+        if self.cfg.optim.policy_step == "first":
+            steps = batch[:, 0]
+        else:
+            rows = torch.arange(batch.shape[0], device=batch.device)
+            steps = batch[rows, torch.randint(batch.shape[1], rows.shape, device=batch.device)]
+        obs = steps.get("observation")
+        td = TensorDict({"action_chunk": steps.get("action_chunk")}, batch_size=steps.batch_size)
         with torch.no_grad(), self._autocast():
             latent = self.agent.world_model.encode(obs)
             td.set(POLICY_COND_KEY, self.agent.condition(latent, obs))
-            if REG_TARGET_KEY in first.keys():  # online.reg_targets=stored
-                td.set(REG_TARGET_KEY, first.get(REG_TARGET_KEY))
+            if REG_TARGET_KEY in steps.keys():  # online.reg_targets=stored
+                td.set(REG_TARGET_KEY, steps.get(REG_TARGET_KEY))
             elif loss_module.reg_policy is not None:
                 td.set(_BC_COND_KEY, self.agent.bc_condition(obs))
         with self._autocast():
