@@ -209,7 +209,8 @@ def test_config_of_an_earlier_version_still_loads():
     task) loads when it agrees with the task and is refused by name when it does not; the old
     ``policy.prior: diffusion|mlp`` is read as ``policy.kind: diffusion|gaussian``; the old
     top-level ``log_every``/``checkpoint_every`` as both sections' keys; a checkpoint without
-    ``policy.condition`` keeps the latent its actor was built for."""
+    ``policy.condition`` keeps the latent its actor was built for, one without
+    ``optim.policy_step`` the first steps it trained on."""
     old = TrainConfig().to_dict()
     old["policy"]["prior"] = old["policy"].pop("kind")
     assert TrainConfig.from_dict(old) == TrainConfig()
@@ -232,6 +233,10 @@ def test_config_of_an_earlier_version_still_loads():
     del old["policy"]["condition"]
     assert TrainConfig.from_checkpoint(old).policy.condition == "latent"
     assert TrainConfig.from_dict(old).policy.condition == "latent+observation"
+    old = TrainConfig().to_dict()  # before optim.policy_step: the slices' first steps
+    del old["optim"]["policy_step"]
+    assert TrainConfig.from_checkpoint(old).optim.policy_step == "first"
+    assert TrainConfig.from_dict(old).optim.policy_step == "any"
 
 
 # ---------------------------------------------------------------------------- schedules

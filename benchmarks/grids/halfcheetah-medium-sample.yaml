@@ -12,4 +12,6 @@ grid_dir: runs/compare/halfcheetah-medium-sample
 results_dir: benchmarks/results/halfcheetah-medium-sample
 dataset_fingerprint: 69414032ba1dfe00
 methods: [modip]
-modip: [preset=quick, recipe=competent, offline.model_steps=20000, planner.readout=sample]
+# The kept results were made before optim.policy_step=any became the default (the DP then
+# trained on the first step of each slice): pinned so that the grid finishes as it began.
+modip: [preset=quick, recipe=competent, offline.model_steps=20000, planner.readout=sample, optim.policy_step=first]

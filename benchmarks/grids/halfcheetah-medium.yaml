@@ -1,5 +1,5 @@
 # python benchmarks/compare.py grid=benchmarks/grids/halfcheetah-medium.yaml  [mode=report]
-# Seeds, budget, evaluation and each method's settings: GridConfig's defaults (benchmarks/compare.py).
+# Seeds, budget and evaluation: GridConfig's defaults (benchmarks/compare.py); MODIP's settings below.
 task: halfcheetah
 dataset: local/halfcheetah/medium-v0
 grid_dir: runs/compare/halfcheetah-medium
@@ -8,3 +8,6 @@ grid_dir: runs/compare/halfcheetah-medium
 #   episodes=200 policy=sac:benchmarks/behaviour/halfcheetah-s0-return_4500.pt action_noise=0.1
 results_dir: benchmarks/results/halfcheetah-medium
 dataset_fingerprint: 69414032ba1dfe00
+# The kept results were made before optim.policy_step=any became the default (the DP then
+# trained on the first step of each slice): pinned so that the grid finishes as it began.
+modip: [preset=quick, recipe=competent, offline.model_steps=20000, optim.policy_step=first]

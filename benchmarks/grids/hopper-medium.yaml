@@ -1,5 +1,5 @@
 # python benchmarks/compare.py grid=benchmarks/grids/hopper-medium.yaml  [mode=report]
-# Seeds, budget, evaluation and each method's settings: GridConfig's defaults (benchmarks/compare.py).
+# Seeds, budget and evaluation: GridConfig's defaults (benchmarks/compare.py); MODIP's settings below.
 task: hopper
 dataset: local/hopper/medium-v0
 grid_dir: runs/compare/hopper-medium
@@ -8,3 +8,6 @@ grid_dir: runs/compare/hopper-medium
 #   episodes=400 policy=sac:benchmarks/behaviour/hopper-s0-return_1500.pt action_noise=0.1
 results_dir: benchmarks/results/hopper-medium
 dataset_fingerprint: e6b287d728f1476f
+# The kept results were made before optim.policy_step=any became the default (the DP then
+# trained on the first step of each slice): pinned so that the grid finishes as it began.
+modip: [preset=quick, recipe=competent, offline.model_steps=20000, optim.policy_step=first]

@@ -14,6 +14,8 @@ eval_every: 2500
 # The preset's own 3k model updates (hopper's 20k were for a critic on 2*10^5 transitions; these
 # demos hold 310): the 10-demo BC rate was chosen with this pretraining (docs/evidence.md
 # "Scripted Lift demonstrations").
-modip: [preset=quick, recipe=competent]
+# The kept results were made before optim.policy_step=any became the default (the DP then
+# trained on the first step of each slice): pinned so that the grid finishes as it began.
+modip: [preset=quick, recipe=competent, optim.policy_step=first]
 # RLPD's 5k random warm-up would be the whole budget; 1k leaves it 4k steps of its own policy.
 rlpd: [utd=5, warmup=1000]

@@ -213,7 +213,7 @@ class OptimConfig:
     grad_clip: float = 10.0  # [D]
     sampler: Literal["episode", "transition"] = "episode"  # [TD-MPC2]
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    policy_step: Literal["first", "any"] = "first"
+    policy_step: Literal["first", "any"] = "any"  # [ours] first: before 2026-12-23
     max_nonfinite: int = 10  # [ours] consecutive non-finite (skipped) updates before a stop
 
 
@@ -288,6 +288,11 @@ class EvalConfig:
     modes: tuple[str, ...] = ("policy", "planner")
 
 
+# Settings added with a new default, and the value a run saved before them had: the DP read the
+# latent alone (its input size depends on it), and trained on the first step of each slice.
+_ADDED_SINCE = {("policy", "condition"): "latent", ("optim", "policy_step"): "first"}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything a run needs. Built once from Hydra's composed dict by :meth:`from_dict`."""
@@ -331,11 +336,11 @@ class TrainConfig:
     @classmethod
     def from_checkpoint(cls, data: dict[str, Any]) -> TrainConfig:
         """The config a checkpoint saved (``to_dict()``). A setting added since it was written
-        takes the value its run had, not today's default: ``policy.condition`` is ``latent``
-        (the actor's input size depends on it)."""
-        policy = data.get("policy", {})
-        if "condition" not in policy:
-            data = {**data, "policy": {**policy, "condition": "latent"}}
+        takes the value its run had, not today's default (:data:`_ADDED_SINCE`)."""
+        for (section, key), value in _ADDED_SINCE.items():
+            part = data.get(section, {})
+            if key not in part:
+                data = {**data, section: {**part, key: value}}
         return cls.from_dict(data)
 
     def to_dict(self) -> dict[str, Any]:
