@@ -1,0 +1,17 @@
+# python benchmarks/compare.py grid=benchmarks/grids/lift-scripted5.yaml  [mode=report]
+# The Lift grid again, with the DP trained on every step of the demos (optim.policy_step=any, the
+# default since 2026-12-23): on the 10 demos of lift-scripted.yaml its BC reads 0.78 over 50
+# episodes, above the issue's 20-60 % band, so this grid is on 5 (README "Every step of an
+# episode trains the DP"). Seeds and evaluation: GridConfig's defaults (benchmarks/compare.py).
+task: lift
+dataset: datasets/lift_scripted5.hdf5
+grid_dir: runs/compare/lift-scripted5
+# python -m torchrl_modip.data.scripted_lift out=datasets/lift_scripted5.hdf5 demos=5 seed=0
+#   successful_only=true  (155 transitions, deterministic: it prints this fingerprint)
+results_dir: benchmarks/results/lift-scripted5
+dataset_fingerprint: b0f8f6289657fc6a
+# lift-scripted.yaml's budget and settings, but for the policy step.
+total_steps: 5000
+eval_every: 2500
+modip: [preset=quick, recipe=competent]
+rlpd: [utd=5, warmup=1000]
