@@ -1,9 +1,9 @@
 """Network building blocks shared by every MODIP component (TD-MPC2 ``common/layers.py`` style).
 
-One definition each: :class:`SimNorm`, :class:`NormedLinear`, :class:`Float32Linear`, :func:`mlp`,
-:class:`LNResNet`
-(the IDQL denoiser trunk), :class:`SinusoidalPosEmb` (diffusion-step embedding) and
-:class:`Mish` (the activation of the world model and the DP, with a faster CPU kernel).
+One definition each: :class:`SimNorm`, :class:`NormedLinear`, :class:`Float32Linear` (heads'
+output layers), :func:`mlp`, :class:`LNResNet` (the IDQL denoiser trunk),
+:class:`SinusoidalPosEmb` (diffusion-step embedding) and :class:`Mish` (the activation of the
+world model and the DP, with a faster CPU kernel).
 """
 
 from __future__ import annotations

@@ -33,18 +33,16 @@ from torchrl_modip.nn import Float32Linear, Mish, NormedLinear, SimNorm, mish
 
 @dataclass(frozen=True)
 class _LayerKind:
-    """What follows a Linear: optional LayerNorm (eps) and an activation name; whether the Linear
-    runs in float32 whatever the compute dtype (:class:`~torchrl_modip.nn.Float32Linear`)."""
+    """What follows a Linear: optional LayerNorm (eps) and an activation name."""
 
     layer_norm_eps: float | None
     act: str | None  # "mish" | "elu" | "simnorm" | None
     simnorm_dim: int = 0
-    float32: bool = False
 
 
 def _kind(layer: nn.Module) -> _LayerKind | None:
-    if type(layer) in (nn.Linear, Float32Linear):
-        return _LayerKind(None, None, float32=type(layer) is Float32Linear)
+    if type(layer) in (nn.Linear, Float32Linear):  # which dtype it runs in: see gather
+        return _LayerKind(None, None)
     if not isinstance(layer, NormedLinear):
         return None
     ln, act = layer.ln, layer.act
