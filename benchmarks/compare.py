@@ -5,6 +5,7 @@ x seeds, one task.
     python benchmarks/compare.py task=hopper dataset=local/hopper/medium-v0 seeds=[0,1,2] \\
         total_steps=20000 eval_every=5000 grid_dir=runs/compare/hopper-medium
     python benchmarks/compare.py grid=<grid.yaml> mode=report      # redraw from finished runs
+    python benchmarks/compare.py grid=<grid.yaml> mode=reread      # final checkpoints, 50 episodes
 
 Keys (``GridConfig``; a ``grid=`` YAML file gives them as a mapping, ``key=value`` arguments
 override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset``,
@@ -15,7 +16,8 @@ override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset
 read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_episode_steps``
 (default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
 those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir``,
-``results_dir``, ``dataset_fingerprint`` and ``mode`` (``run`` or ``report``).
+``results_dir``, ``dataset_fingerprint``, ``mode`` (``run``, ``report`` or ``reread``),
+``reread_episodes`` and ``reread_seed``.
 
 A grid longer than one machine's life: with ``results_dir`` each finished run's results are
 copied there (a few kB, to commit), stamped with the fingerprint of the data it was made on
@@ -53,6 +55,15 @@ over seeds of the final metric per method, BC included, and of each seed's mean 
 std over seeds per method, BC as a horizontal line) and ``<grid_dir>/summary.json``. Exit
 status: 0 when every run finished, 1 when some did not (the table then says which are
 missing), 2 on a bad argument.
+
+``mode=reread``: ten evaluation episodes per point swing too widely to rank methods on a
+sparse task (README, "Scripted Lift"), so each finished run's final checkpoint is read again
+over ``reread_episodes`` episodes on reset seeds ``reread_seed + i`` that no run saw, the same
+for every run, in each of its method's modes (``torchrl_modip.evaluate``; the BC policy of
+``modip`` and ``prior_mlp`` runs too). Each read-out is kept beside the run and in
+``results_dir/reread/`` (stamped like the results), and is not read again; ``table.md`` then
+gets a second table: per seed, mean ± std, and the paired difference to BC of the same seed
+(mean ± standard error over seeds). RLPD's checkpoints are not MODIP agents and are not re-read.
 """
 
 from __future__ import annotations
@@ -89,11 +100,22 @@ class Method:
     ablation: str | None
     curves: tuple[tuple[str, str], ...]
     pretrained_by: str | None = None
+    # mode=reread reads the curves' modes and these (label, torchrl_modip.evaluate mode) too
+    reread_also: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def reread(self) -> tuple[tuple[str, str], ...]:
+        """What ``mode=reread`` evaluates: (label, mode); none for RLPD (not a MODIP agent)."""
+        return (*self.reread_also, *self.curves) if self.entry == "modip" else ()
 
 
+BC_LABEL = "BC (pretrained DP)"
 METHODS = {
     "modip": Method(
-        "modip", "none", (("MODIP (planner)", "planner"), ("MODIP (policy only)", "policy"))
+        "modip",
+        "none",
+        (("MODIP (planner)", "planner"), ("MODIP (policy only)", "policy")),
+        reread_also=((BC_LABEL, "bc"),),
     ),
     # The DP-alone control: BC trained as long as MODIP distils, in the same pipeline.
     "bc_continued": Method(
@@ -104,11 +126,14 @@ METHODS = {
     ),
     # The same world model and critic as MODIP's run, a Gaussian MLP prior in place of the DP.
     "prior_mlp": Method(
-        "modip", "prior_mlp", (("MLP prior (planner)", "planner"),), pretrained_by="modip"
+        "modip",
+        "prior_mlp",
+        (("MLP prior (planner)", "planner"),),
+        pretrained_by="modip",
+        reread_also=(("MLP prior: its Gaussian BC", "bc"), ("MLP prior: actor alone", "policy")),
     ),
     "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
 }
-BC_LABEL = "BC (pretrained DP)"
 
 
 @dataclass(frozen=True)
@@ -137,23 +162,28 @@ class GridConfig:
     results_dir: str | None = None
     dataset_fingerprint: str | None = None  # refuse other data than the grid's results were on
     mode: str = "run"
+    # mode=reread: episodes per final checkpoint and mode, on reset seeds no run evaluates
+    reread_episodes: int = 50
+    reread_seed: int = 50_000
 
     def check(self) -> None:
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown:
             raise ValueError(f"unknown methods {unknown} (known: {list(METHODS)})")
-        if self.mode not in ("run", "report"):
-            raise ValueError(f"mode must be run or report, got {self.mode!r}")
+        if self.mode not in ("run", "report", "reread"):
+            raise ValueError(f"mode must be run, report or reread, got {self.mode!r}")
         if not self.seeds:
             raise ValueError("seeds is empty")
         counts = {"total_steps": self.total_steps, "eval_every": self.eval_every}
         counts.update(eval_episodes=self.eval_episodes, max_episode_steps=self.max_episode_steps)
-        counts.update(last_evals=self.last_evals)
+        counts.update(last_evals=self.last_evals, reread_episodes=self.reread_episodes)
+        counts.update(reread_seed=self.reread_seed)
         for name, value in {**counts, **{f"seed {s!r}": s for s in self.seeds}}.items():
             if not isinstance(value, int) or isinstance(value, bool):
                 raise ValueError(f"{name} must be an integer, got {value!r}")
-        if self.last_evals < 1:
-            raise ValueError(f"last_evals must be at least 1, got {self.last_evals}")
+        for name in ("last_evals", "reread_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
 
     def run_dir(self, method: str, seed: int) -> Path:
         return Path(self.grid_dir) / f"{method}-s{seed}"
@@ -171,6 +201,13 @@ class GridConfig:
     def archived(self, method: str, seed: int) -> Path | None:
         """Where the run's results are kept in ``results_dir`` (None without one)."""
         return Path(self.results_dir) / f"{method}-s{seed}.json" if self.results_dir else None
+
+    def reread_paths(self, method: str, seed: int, mode: str) -> list[Path]:
+        """Where one re-read is written: beside the run, and kept in ``results_dir/reread``."""
+        paths = [self.run_dir(method, seed) / "reread" / f"{mode}.json"]
+        if self.results_dir:
+            paths.append(Path(self.results_dir) / "reread" / f"{method}-s{seed}-{mode}.json")
+        return paths
 
 
 def parse_grid(argv: Sequence[str]) -> GridConfig:
@@ -359,6 +396,44 @@ def _run_child(cmd: list[str], log) -> tuple[int, bool]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def read_reread(cfg: GridConfig, method: str, seed: int, mode: str) -> dict | None:
+    """One re-read with the grid's ``reread_episodes`` and ``reread_seed``, if made."""
+    for path in cfg.reread_paths(method, seed, mode):
+        if path.is_file():
+            kept = json.loads(path.read_text())
+            if kept["reread"] == {"episodes": cfg.reread_episodes, "seed": cfg.reread_seed}:
+                return kept
+    return None
+
+
+def reread_grid(cfg: GridConfig) -> list[str]:
+    """Evaluate each finished run's final checkpoint in its method's modes (``mode=reread``,
+    module docstring) where not done yet; returns what could not be read (no checkpoint)."""
+    from torchrl_modip.evaluate import run as evaluate
+
+    fingerprint, missing = grid_fingerprint(cfg), []
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            checkpoint = cfg.run_dir(method, seed) / CHECKPOINT
+            for _, mode in METHODS[method].reread:
+                name = f"{method}-s{seed} {mode}"
+                if read_reread(cfg, method, seed, mode) is not None:
+                    continue
+                if read_results(cfg, method, seed) is None or not checkpoint.is_file():
+                    missing.append(name)
+                    continue
+                print(f"compare: re-reading {name} over {cfg.reread_episodes} episodes", flush=True)
+                summary = evaluate(
+                    str(checkpoint), episodes=cfg.reread_episodes, mode=mode, seed=cfg.reread_seed
+                )
+                reread = {"episodes": cfg.reread_episodes, "seed": cfg.reread_seed}
+                kept = {**summary, "reread": reread, "dataset_fingerprint": fingerprint}
+                for path in cfg.reread_paths(method, seed, mode):
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    write_json(path, kept)
+    return missing
+
+
 def _mean_std(values: list[float]) -> tuple[float, float]:
     return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
@@ -394,7 +469,44 @@ def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
                     if key in entry:
                         points.setdefault(entry["env_steps"], []).append(entry[key])
     rows = {"finals": finals, "last_evals": lasts, "wall_time_s": wall}
-    return {**rows, "dataset_fingerprints": sorted(fingerprints)}, curves, missing
+    rows.update(rereads=collect_rereads(cfg), dataset_fingerprints=sorted(fingerprints))
+    return rows, curves, missing
+
+
+def collect_rereads(cfg: GridConfig) -> dict[str, dict[int, float]]:
+    """Per label, the re-read metric of each seed that has one (``mode=reread``)."""
+    rereads: dict[str, dict[int, float]] = {}
+    for method in cfg.methods:
+        for seed in cfg.seeds:
+            for label, mode in METHODS[method].reread:
+                kept = read_reread(cfg, method, seed, mode)
+                if kept is not None:
+                    rereads.setdefault(label, {})[seed] = kept["metric"]
+    return rereads
+
+
+def reread_table(cfg: GridConfig, rereads: dict[str, dict[int, float]], metric: str) -> list[str]:
+    """The re-reads as markdown: per seed, mean ± std, and the paired difference to the BC of
+    the same seed (mean ± standard error over the seeds both have)."""
+    seeds = list(cfg.seeds)
+    lines = [
+        f"Final checkpoints re-read over {cfg.reread_episodes} episodes (reset seeds "
+        f"{cfg.reread_seed} + i, the same for every run), {metric}:",
+        "",
+        f"| method | {' | '.join(f'seed {s}' for s in seeds)} | mean ± std | "
+        "paired difference to BC (mean ± se) |",
+        "|---|" + "---|" * (len(seeds) + 2),
+    ]
+    bc = rereads.get(BC_LABEL, {})
+    for label, values in rereads.items():
+        cells = [f"{values[s]:.3f}" if s in values else "—" for s in seeds]
+        mean = "{:.3f} ± {:.3f}".format(*_mean_std(list(values.values())))
+        diffs = [values[s] - bc[s] for s in seeds if s in values and s in bc]
+        paired = "—"
+        if label != BC_LABEL and len(diffs) > 1:
+            paired = f"{np.mean(diffs):+.3f} ± {np.std(diffs, ddof=1) / np.sqrt(len(diffs)):.3f}"
+        lines.append(f"| {label} | {' | '.join(cells)} | {mean} | {paired} |")
+    return lines
 
 
 def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) -> Path:
@@ -420,6 +532,8 @@ def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) ->
         lines.append(f"| {label} | {cell(values)} | {last} | {len(values)} | {wall_text} |")
     if missing:
         lines += ["", f"Not finished (left out): {', '.join(missing)}"]
+    if rows["rereads"]:
+        lines += ["", *reread_table(cfg, rows["rereads"], metric)]
     path = Path(cfg.grid_dir) / "table.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -488,7 +602,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     os.makedirs(cfg.grid_dir, exist_ok=True)
     try:
-        failed = run_grid(cfg) if cfg.mode == "run" else []
+        if cfg.mode == "run":
+            failed = run_grid(cfg)
+        elif cfg.mode == "reread":
+            failed = reread_grid(cfg)
+        else:
+            failed = []
     except ValueError as err:  # the data: missing, unreadable (DatasetError) or not the grid's
         print(f"compare: error: {err}", file=sys.stderr)
         return 2

@@ -23,6 +23,7 @@ from torch import nn
 from torchrl_modip.baselines import make_replay_buffer, rlpd
 from torchrl_modip.collect import collect
 from torchrl_modip.data import dataset_fingerprint, load_minari
+from torchrl_modip.evaluate import run as evaluate
 from torchrl_modip.runtime import RunStopped
 from torchrl_modip.train import compose
 from torchrl_modip.training.config import TrainConfig
@@ -224,6 +225,30 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     assert "Not finished (left out): modip-s1" in (tmp_path / "grid" / "table.md").read_text()
     assert mtimes == {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
 
+    # mode=reread: each final checkpoint again, on other reset seeds, in each of its modes.
+    assert compare.main([f"grid={path}", "mode=reread", "reread_episodes=2", "reread_seed=7"]) == 0
+    checkpoint = tmp_path / "grid" / "modip-s0" / "checkpoints" / "last.pt"
+    direct = evaluate(str(checkpoint), episodes=2, mode="bc", seed=7)
+    kept_bc = tmp_path / "kept" / "reread" / "modip-s0-bc.json"
+    assert json.loads(kept_bc.read_text())["returns"] == direct["returns"]
+    assert json.loads(kept_bc.read_text())["dataset_fingerprint"] == fingerprint
+    table = (tmp_path / "grid" / "table.md").read_text()
+    reread = table.split("re-read over 2 episodes")[1].splitlines()
+    rows = {line.split("|")[1].strip(): line.split("|")[2:] for line in reread if line[:2] == "| "}
+    assert list(rows)[1:] == [
+        *expected,
+        "MLP prior: its Gaussian BC",
+        "MLP prior: actor alone",
+        "MLP prior (planner)",
+    ]  # RLPD's checkpoint is not a MODIP agent: not re-read
+    assert float(rows[compare.BC_LABEL][0]) == pytest.approx(direct["metric"], abs=1e-3)
+    made = kept_bc.stat().st_mtime
+    assert compare.main([f"grid={path}", "mode=reread", "reread_episodes=2", "reread_seed=7"]) == 0
+    assert kept_bc.stat().st_mtime == made  # read once
+    assert compare.main([f"grid={path}", "mode=report"]) == 0
+    table = (tmp_path / "grid" / "table.md").read_text()
+    assert "re-read" not in table  # made with other reread settings than the default ones
+
     # Another machine: the run directories are gone, the kept results (stamped) finish the grid.
     kept = {r: json.loads((tmp_path / "kept" / f"{r}.json").read_text()) for r in runs}
     assert {k["dataset_fingerprint"] for k in kept.values()} == {fingerprint}
@@ -232,6 +257,9 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     assert compare.main([f"grid={path}"]) == 0
     assert sorted(p.name for p in (tmp_path / "grid").iterdir() if p.is_dir()) == []
     assert (tmp_path / "grid" / "table.md").read_text() == table
+    assert compare.main([f"grid={path}", "mode=reread", "reread_episodes=2", "reread_seed=7"]) == 0
+    assert kept_bc.stat().st_mtime == made  # the kept re-reads, with no checkpoint left
+    assert "re-read over 2 episodes" in (tmp_path / "grid" / "table.md").read_text()
     # Other data than the kept results were made on: refused before any run, by name.
     assert compare.main([f"grid={path}", "dataset_fingerprint=0123456789abcdef"]) == 2
     assert "0123456789abcdef" in capsys.readouterr().err
@@ -334,8 +362,11 @@ def test_report_leaves_out_modes_a_run_did_not_evaluate(tmp_path):
 def test_grid_rejects_unknown_keys_and_methods(capsys):
     assert compare.main(["nope=1"]) == 2
     assert compare.main(["methods=[modip,sac]"]) == 2
+    assert compare.main(["mode=reread", "reread_episodes=0"]) == 2
+    assert compare.main(["mode=rerun"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 2 and "nope" in err[0] and "sac" in err[1]
+    assert len(err) == 4 and "nope" in err[0] and "sac" in err[1]
+    assert "reread_episodes" in err[2] and "rerun" in err[3]
 
 
 @pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "grids").glob("*.yaml")))
