@@ -202,6 +202,11 @@ class GridConfig:
         """Where the run's results are kept in ``results_dir`` (None without one)."""
         return Path(self.results_dir) / f"{method}-s{seed}.json" if self.results_dir else None
 
+    @property
+    def reread_settings(self) -> dict[str, int]:
+        """What a kept re-read records and must match to count for this grid."""
+        return {"episodes": self.reread_episodes, "seed": self.reread_seed}
+
     def reread_paths(self, method: str, seed: int, mode: str) -> list[Path]:
         """Where one re-read is written: beside the run, and kept in ``results_dir/reread``."""
         paths = [self.run_dir(method, seed) / "reread" / f"{mode}.json"]
@@ -401,7 +406,7 @@ def read_reread(cfg: GridConfig, method: str, seed: int, mode: str) -> dict | No
     for path in cfg.reread_paths(method, seed, mode):
         if path.is_file():
             kept = json.loads(path.read_text())
-            if kept["reread"] == {"episodes": cfg.reread_episodes, "seed": cfg.reread_seed}:
+            if kept["reread"] == cfg.reread_settings:
                 return kept
     return None
 
@@ -414,20 +419,20 @@ def reread_grid(cfg: GridConfig) -> list[str]:
     fingerprint, missing = grid_fingerprint(cfg), []
     for method in cfg.methods:
         for seed in cfg.seeds:
+            reread = METHODS[method].reread
+            modes = [m for _, m in reread if read_reread(cfg, method, seed, m) is None]
             checkpoint = cfg.run_dir(method, seed) / CHECKPOINT
-            for _, mode in METHODS[method].reread:
+            if modes and (read_results(cfg, method, seed) is None or not checkpoint.is_file()):
+                missing += [f"{method}-s{seed} {mode}" for mode in modes]
+                continue
+            for mode in modes:
                 name = f"{method}-s{seed} {mode}"
-                if read_reread(cfg, method, seed, mode) is not None:
-                    continue
-                if read_results(cfg, method, seed) is None or not checkpoint.is_file():
-                    missing.append(name)
-                    continue
                 print(f"compare: re-reading {name} over {cfg.reread_episodes} episodes", flush=True)
                 summary = evaluate(
                     str(checkpoint), episodes=cfg.reread_episodes, mode=mode, seed=cfg.reread_seed
                 )
-                reread = {"episodes": cfg.reread_episodes, "seed": cfg.reread_seed}
-                kept = {**summary, "reread": reread, "dataset_fingerprint": fingerprint}
+                kept = {**summary, "reread": cfg.reread_settings}
+                kept["dataset_fingerprint"] = fingerprint
                 for path in cfg.reread_paths(method, seed, mode):
                     path.parent.mkdir(parents=True, exist_ok=True)
                     write_json(path, kept)
