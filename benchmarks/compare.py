@@ -546,13 +546,21 @@ def write_table(cfg: GridConfig, rows: dict, missing: list[str], metric: str) ->
 
 def plot_grid(cfg: GridConfig, rows: dict, curves: dict, metric: str) -> Path:
     """``<task>.png``: each method's mean over seeds vs env steps with a ± std band (at the
-    evaluation points every finished seed has), BC's mean as a horizontal line."""
+    evaluation points every finished seed has), BC's mean as a horizontal line; beside it,
+    when there are re-reads, each label's re-read per seed (dots) and mean ± std."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    rereads = rows["rereads"]
+    if rereads:
+        fig, (ax, side) = plt.subplots(
+            1, 2, figsize=(12, 4.5), gridspec_kw={"width_ratios": [3, 2]}
+        )
+        plot_rereads(cfg, side, rereads, metric)
+    else:
+        fig, ax = plt.subplots(figsize=(7, 4.5))
     for label, points in curves.items():
         seeds = len(rows["finals"][label])
         steps = sorted(s for s, values in points.items() if len(values) == seeds)
@@ -578,6 +586,24 @@ def plot_grid(cfg: GridConfig, rows: dict, curves: dict, metric: str) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def plot_rereads(cfg: GridConfig, ax, rereads: dict[str, dict[int, float]], metric: str) -> None:
+    """The final checkpoints' re-reads: one row per label, its seeds as dots, mean ± std."""
+    labels = list(rereads)
+    for row, label in enumerate(labels):
+        values = list(rereads[label].values())
+        mean, std = _mean_std(values)
+        ax.errorbar(mean, row, xerr=std, fmt="D", color="black", capsize=4)
+        ax.scatter(values, [row] * len(values), alpha=0.6, zorder=3)
+    if BC_LABEL in rereads:
+        bc = float(np.mean(list(rereads[BC_LABEL].values())))
+        ax.axvline(bc, color="gray", linestyle="--")
+    ax.set_yticks(range(len(labels)), labels, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"{metric}, final checkpoint over {cfg.reread_episodes} episodes")
+    ax.set_title("re-read: seeds (dots), mean ± std")
+    ax.grid(alpha=0.3, axis="x")
 
 
 def report(cfg: GridConfig) -> list[str]:

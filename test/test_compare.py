@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import pytest
 import torch
 import yaml
@@ -213,7 +214,8 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
         assert yaml.safe_load((run / "config.yaml").read_text())["init_from"] == str(shared)
     history = json.loads((control / "results.json").read_text())["history"]
     assert history[0]["policy"] == curves[0]["policy"]
-    assert (tmp_path / "grid" / "hopper.png").stat().st_size > 0
+    figure = tmp_path / "grid" / "hopper.png"
+    width = plt.imread(figure).shape[1]  # the curves alone: no re-reads yet
     summary = json.loads((tmp_path / "grid" / "summary.json").read_text())
     assert all(len(v) == 1 for v in summary["finals"].values())
     # A rerun skips every finished run; report mode only redraws.
@@ -242,6 +244,7 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
         "MLP prior (planner)",
     ]  # RLPD's checkpoint is not a MODIP agent: not re-read
     assert float(rows[compare.BC_LABEL][0]) == pytest.approx(direct["metric"], abs=1e-3)
+    assert plt.imread(figure).shape[1] > width  # the re-reads' panel beside the curves
     made = kept_bc.stat().st_mtime
     assert compare.main([f"grid={path}", "mode=reread", "reread_episodes=2", "reread_seed=7"]) == 0
     assert kept_bc.stat().st_mtime == made  # read once
