@@ -234,6 +234,108 @@ def test_readouts_execute_the_mean_the_best_or_a_weighted_draw():
     torch.testing.assert_close(freq, torch.softmax(score, 0), atol=0.015, rtol=0)
 
 
+class ScaledFirstActionModel(FirstActionModel):
+    """Reward ``scale * a[0]``: the same ranking at another return scale."""
+
+    def __init__(self, scale):
+        self.scale = scale
+
+    def reward(self, z, a):
+        return self.scale * a[:, :1]
+
+
+class DisagreeingCritic:
+    """Two V heads, 0 and ``gap`` everywhere: their half-range is ``gap / 2``."""
+
+    def __init__(self, gap):
+        self.gap = gap
+
+    def v(self, z):
+        zero = z.new_zeros(z.shape[0], 1)
+        return torch.stack([zero, zero + self.gap])
+
+    def value(self, z):
+        return self.v(z).min(0).values
+
+
+_VALUES = torch.tensor([-0.5, 0.0, 0.5, 1.0])  # candidates' constant first action dimension
+
+
+def _selection_planner(model=None, critic=None, **kwargs):
+    candidates = _VALUES.view(4, 1, 1).expand(4, 4, 2)
+    settings = dict(num_samples=4, num_prior_samples=4, num_elites=4, iterations=1)
+    return DPGuidedMPPIPlanner(
+        model or FirstActionModel(),
+        critic or DisagreeingCritic(0.0),
+        SPEC,
+        prior=FixedPrior(candidates),
+        **{**settings, **kwargs},
+    )
+
+
+def test_score_norm_makes_the_weights_independent_of_the_return_scale():
+    """Rewards x1 and x100 rank alike: with ``score_norm`` the elites are drawn with the same
+    weights (the same actions from one seed); App. A's raw-return softmax turns one-hot."""
+    actions = {}
+    for norm in (False, True):
+        for scale in (1.0, 100.0):
+            planner = _selection_planner(
+                ScaledFirstActionModel(scale), readout="sample", temperature=1.0, score_norm=norm
+            )
+            torch.manual_seed(0)
+            actions[norm, scale] = planner.plan(X0.repeat(4000, 1))[0][:, 0]
+    torch.testing.assert_close(actions[True, 1.0], actions[True, 100.0])
+    assert (actions[False, 100.0] == 1.0).all()  # raw returns x100: always the best
+    assert (actions[False, 1.0] != 1.0).float().mean() > 0.05
+    # the weights are softmax(tau * G / std(G)) within the state
+    score = _VALUES * sum(GAMMA**k for k in range(4))
+    freq = (actions[True, 1.0].unsqueeze(1) == _VALUES).float().mean(0)
+    expected = torch.softmax(score / score.std(unbiased=False), 0)
+    torch.testing.assert_close(freq, expected, atol=0.03, rtol=0)
+
+
+def test_pessimism_subtracts_the_value_heads_disagreement():
+    """``pessimism=k``: terminal mean(V) - k |V1 - V2| / 2; ``k=1`` is the Critic's min."""
+    candidates = _VALUES.view(1, 4, 1, 1).expand(3, 4, 4, 2)
+    obs = X0.repeat(3, 1)
+    scores = {
+        k: _selection_planner(critic=DisagreeingCritic(2.0), pessimism=k).score(obs, candidates)
+        for k in (0.0, 1.0, 3.0)
+    }
+    end = GAMMA**4
+    torch.testing.assert_close(scores[0.0] - scores[1.0], torch.full((3, 4), end * 1.0))
+    torch.testing.assert_close(scores[1.0] - scores[3.0], torch.full((3, 4), end * 2.0))
+    default, pessimistic = _small_modip_planner(), _small_modip_planner(pessimism=1.0)
+    generator = torch.Generator().manual_seed(1)
+    obs = torch.randn(5, 17, generator=generator)
+    seqs = torch.rand(5, 3, 4, 6, generator=generator) * 2 - 1
+    torch.testing.assert_close(pessimistic.score(obs, seqs), default.score(obs, seqs))
+
+
+@pytest.mark.parametrize("gap, falls_back", [(1.0, False), (10.0, True)])
+def test_prior_fallback_acts_with_the_prior_when_the_heads_disagree(gap, falls_back):
+    """The top candidate (1.0) beats the median (0.25) by 0.75 * sum(gamma^k) ~ 2.96: a head
+    disagreement of gamma^4 * gap / 2 above it (gap 10) hands the step to the prior's first
+    draw (-0.5); below it (gap 1) the best is executed."""
+    planner = _selection_planner(critic=DisagreeingCritic(gap), readout="best", prior_fallback=1.0)
+    action, plan = planner.plan(X0.repeat(6, 1))
+    expected = -0.5 if falls_back else 1.0
+    assert (action == expected).all()
+    assert int(planner.prior_fallback_count) == (6 if falls_back else 0)
+    assert int(planner.plan_count) == 6
+    if falls_back:  # the warm start follows the executed prior draw
+        assert (plan == -0.5).all()
+
+
+def test_selection_settings_refuse_what_they_cannot_read():
+    with pytest.raises(ValueError, match="both V heads"):
+        _selection_planner(critic=LQRCritic(), pessimism=1.0)
+    with pytest.raises(ValueError, match="both V heads"):
+        _selection_planner(terminal="none", prior_fallback=1.0)
+    with pytest.raises(ValueError, match="needs a prior"):
+        DPGuidedMPPIPlanner(LQRModel(), DisagreeingCritic(1.0), SPEC, prior_fallback=1.0)
+
+
 # ------------------------------------------------------------------ TensorDict face and specs
 class PushModel(LQRModel):
     """Reward grows with |a|: the unconstrained optimum lies outside the bounds."""

@@ -237,6 +237,11 @@ class FusedLatentRollout:
         return torch.stack(rewards), z
 
     def value(self, z: Tensor) -> Tensor:
+        v = self.head_values(z)
+        return v.min(0).values if self.critic.value_reduce == "min" else v.mean(0)
+
+    def head_values(self, z: Tensor) -> Tensor:
+        """Both V heads stacked, ``[2, R, 1]`` float32 (``Critic.v``)."""
         return self._value_fn(z, self._gathered()[1])
 
     def _step(self, z: Tensor, a: Tensor, weights: list[Tensor]) -> tuple[Tensor, Tensor]:
@@ -247,5 +252,4 @@ class FusedLatentRollout:
 
     def _value(self, z: Tensor, weights: list[Tensor]) -> Tensor:
         pre = torch.mm(z.to(self.dtype), weights[0]) + weights[1]
-        v = torch.stack(self.value_heads.forward(pre, weights)).float()
-        return v.min(0).values if self.critic.value_reduce == "min" else v.mean(0)
+        return torch.stack(self.value_heads.forward(pre, weights)).float()

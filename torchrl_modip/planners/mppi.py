@@ -81,6 +81,16 @@ def _leaf_action_spec(action_spec: TensorSpec, action_key: NestedKey) -> TensorS
     return action_spec.clone()
 
 
+def _finite_std(returns: Tensor, finite: Tensor) -> Tensor:
+    """``[B, 1]``: standard deviation of each row's finite returns (a floor keeps equal scores
+    finite)."""
+    count = finite.sum(1, keepdim=True).clamp_min(1)
+    values = returns.masked_fill(~finite, 0.0)
+    mean = values.sum(1, keepdim=True) / count
+    var = ((values - mean).square() * finite).sum(1, keepdim=True) / count
+    return var.sqrt().clamp_min(1e-6)
+
+
 @contextlib.contextmanager
 def _eval_mode(*objects):
     """Plan with dropout off (``eval()``), then give each module back its training flag."""
@@ -132,7 +142,22 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             ``reads_observation`` can only be sampled at the real state, so it refuses
             ``horizon > H_pi`` and the ``"q"`` terminal (both sample at imagined latents).
         horizon, num_samples, num_prior_samples, num_elites, iterations: H, N, N_pi, K, I.
-        temperature: inverse temperature tau of the elite weights (App. A; paper: 0.01).
+        temperature: inverse temperature tau of the elite weights (App. A; paper: 0.01, on raw
+            returns; with ``score_norm`` on returns in units of their spread within the state,
+            where TD-MPC2's 0.5 is a natural value).
+        score_norm: divide each state's candidate returns by their standard deviation within
+            that state before the temperature, so the elite weights do not depend on the
+            task's return scale (with raw returns of ~400 spread by ~1, App. A's 0.01 weights
+            the elites within 2 % of uniform on one task and one-hot on another).
+        pessimism: ``None``: the critic's own terminal ``value(z)`` (the min of the two V
+            heads for :class:`~torchrl_modip.modules.Critic`). A number ``k``: the terminal is
+            ``mean(V1, V2) - k * |V1 - V2| / 2`` (``k = 1`` is the min, ``0`` the mean); needs a
+            critic with both heads (``v(z) -> [2, ..., 1]``).
+        prior_fallback: ``None``: off. A number ``kappa``: act with the prior's first draw (an
+            unranked DP sample, what the DP alone would do) wherever the top-scored candidate's
+            margin over the state's median score is at most ``kappa`` times its uncertainty
+            (``gamma^H |V1 - V2| / 2`` at its terminal latent): a ranking the critic's own heads
+            do not agree on is not acted on. Needs a prior, terminal ``"value"`` and both heads.
         min_std, max_std: clamp of the Gaussian std (TD-MPC2: 0.05, 2).
         gamma: discount of Eq. (6).
         terminal: ``"value"`` (V(z_H), Eq. (6)), ``"q"`` (Q(z_H, pi(z_H)) with the prior sampled
@@ -165,6 +190,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         fallback_count: number of (env, call) pairs for which, in some iteration, every candidate
             had a non-finite return; those envs act with the prior's first sequence (or the
             warm-start plan without a prior) instead.
+        prior_fallback_count: number of (env, call) pairs that acted with the prior's first
+            draw by ``prior_fallback``; ``plan_count``: (env, call) pairs planned.
     """
 
     def __init__(
@@ -181,6 +208,9 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         num_elites: int = 64,
         iterations: int = 6,
         temperature: float = 0.01,
+        score_norm: bool = False,
+        pessimism: float | None = None,
+        prior_fallback: float | None = None,
         min_std: float = 0.05,
         max_std: float = 2.0,
         gamma: float = 0.99,
@@ -209,6 +239,14 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
                     f"it needs horizon <= its chunk ({prior.chunk}) and a terminal other than "
                     f"'q', got horizon={horizon}, terminal={terminal!r}"
                 )
+        needs_heads = pessimism is not None or prior_fallback is not None
+        if needs_heads and (terminal != "value" or not hasattr(critic, "v")):
+            raise ValueError(
+                "pessimism and prior_fallback read both V heads: they need terminal='value' and "
+                f"a critic with v(z) (a Critic), got terminal={terminal!r}, {type(critic).__name__}"
+            )
+        if prior_fallback is not None and prior is None:
+            raise ValueError("prior_fallback acts with a prior draw: it needs a prior")
         num_prior_samples = num_prior_samples if prior is not None else 0
         if not 0 <= num_prior_samples <= num_samples or not 0 < num_elites <= num_samples:
             raise ValueError(
@@ -224,6 +262,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         self.horizon, self.num_samples, self.num_elites = horizon, num_samples, num_elites
         self.num_prior_samples, self.iterations = num_prior_samples, iterations
         self.temperature, self.gamma = temperature, gamma
+        self.score_norm, self.pessimism, self.prior_fallback = score_norm, pessimism, prior_fallback
+        self._needs_heads = needs_heads
         self.min_std, self.max_std = min_std, max_std
         self.terminal, self.readout, self.policy_only = terminal, readout, policy_only
         self.exploration_std, self.amp_dtype = exploration_std, amp_dtype
@@ -231,7 +271,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         bounded = hasattr(spec, "space") and hasattr(spec.space, "low")
         self.register_buffer("low", spec.space.low.float() if bounded else None)
         self.register_buffer("high", spec.space.high.float() if bounded else None)
-        self.register_buffer("fallback_count", torch.zeros((), dtype=torch.long), persistent=False)
+        for name in ("fallback_count", "prior_fallback_count", "plan_count"):
+            self.register_buffer(name, torch.zeros((), dtype=torch.long), persistent=False)
         self.out_keys = [action_key, mean_key]
         self.spec = Composite(
             {action_key: spec, mean_key: Unbounded((horizon, self.action_dim), dtype=spec.dtype)}
@@ -262,15 +303,18 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             )
         if self._fused is not None:
             self._rollout, self._value = self._fused.rollout, self._fused.value
+            self._heads = self._fused.head_values
             return
         self._rollout, self._value = self._protocol_rollout, getattr(self.critic, "value", None)
+        self._heads = getattr(self.critic, "v", None)
         if self._compile:
             self._rollout = torch.compile(self._rollout, dynamic=False)
             self._value = self._value and torch.compile(self._value, dynamic=False)
+            self._heads = self._heads and torch.compile(self._heads, dynamic=False)
 
     def __getstate__(self) -> dict:  # compiled functions do not pickle: rebuilt on load
         state = dict(super().__getstate__())
-        for key in ("_rollout", "_value", "_sample_chunks"):
+        for key in ("_rollout", "_value", "_heads", "_sample_chunks"):
             state.pop(key, None)
         return state
 
@@ -360,6 +404,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         actions, noise = self._candidate_buffers(batch, z.device)
         scores = z.new_empty(batch, n, dtype=torch.float32)  # Eq. (6) without a "q" terminal
         z_end = z.new_empty(batch, n, z.shape[-1])  # z_H per candidate, for a "q" terminal
+        spread = z.new_zeros(batch, n, dtype=torch.float32)  # gamma^H |V1 - V2| / 2
         if n_prior:
             actions[:, :, :n_prior] = self._prior_sequences(z, cond, n_prior)
         warm_start, std = mean, torch.full_like(mean, self.max_std)
@@ -376,7 +421,9 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             # every iteration, as for all candidates).
             new = slice(0 if i == 0 else n_prior, n)
             if new.start < n:
-                self._imagine_into(scores[:, new], z_end[:, new], z, actions[:, :, new])
+                self._imagine_into(
+                    scores[:, new], z_end[:, new], spread[:, new], z, actions[:, :, new]
+                )
             returns = self._add_q_terminal(scores, z_end)
             finite = returns.isfinite()
             failed |= ~finite.any(dim=1)
@@ -385,16 +432,31 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             elites = actions.gather(2, idx.view(1, batch, k, 1).expand(horizon, batch, k, adim))
             # App. A: w = softmax(tau * (G - G_max)) over the elites (softmax subtracts the max);
             # a row without any finite return gets uniform weights (and falls back below).
-            weights = torch.softmax(self.temperature * elite_returns, dim=1).nan_to_num_(1.0 / k)
+            logits = elite_returns
+            if self.score_norm:
+                logits = logits / _finite_std(returns, finite)
+            weights = torch.softmax(self.temperature * logits, dim=1).nan_to_num_(1.0 / k)
             weights = weights.view(1, batch, k, 1)
             mean = (weights * elites).sum(dim=2)
             var = (weights * (elites - mean.unsqueeze(2)).square()).sum(dim=2)
             std = var.sqrt().clamp_(self.min_std, self.max_std)
         self.fallback_count += failed.sum()
+        self.plan_count += batch
         fallback = actions[:, :, 0] if n_prior else warm_start
         executed = self._read_out(elites, weights, mean)
+        if self.prior_fallback is not None and elites is not None:
+            unsure = self._unsure(returns, finite, spread) & ~failed
+            self.prior_fallback_count += unsure.sum()
+            failed = failed | unsure
         failed = failed.view(1, batch, 1)
         return torch.where(failed, fallback, executed), torch.where(failed, fallback, mean)
+
+    def _unsure(self, returns: Tensor, finite: Tensor, spread: Tensor) -> Tensor:
+        """``[B]``: the top candidate's margin over the median is within ``prior_fallback``
+        times its value heads' disagreement."""
+        best, idx = returns.max(dim=1)
+        median = returns.masked_fill(~finite, torch.nan).nanmedian(dim=1).values
+        return best - median <= self.prior_fallback * spread.gather(1, idx[:, None])[:, 0]
 
     def _read_out(self, elites: Tensor | None, weights: Tensor | None, mean: Tensor) -> Tensor:
         """The executed sequence ``[H, B, A]`` from the final elites ``[H, B, K, A]`` (sorted
@@ -407,14 +469,21 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         idx = torch.multinomial(weights.view(batch, k), 1)  # [B, 1]
         return elites.gather(2, idx.view(1, batch, 1, 1).expand(horizon, batch, 1, adim))[:, :, 0]
 
-    def _imagine_into(self, scores: Tensor, z_end: Tensor, z: Tensor, actions: Tensor) -> None:
+    def _imagine_into(
+        self, scores: Tensor, z_end: Tensor, spread: Tensor, z: Tensor, actions: Tensor
+    ) -> None:
         """Imagine candidates ``actions [H, B, n, A]`` from latents ``z [B, L]``; write their
-        scores without a "q" terminal to ``scores [B, n]`` and their ``z_H`` to ``z_end``."""
+        scores without a "q" terminal to ``scores [B, n]``, their ``z_H`` to ``z_end`` and
+        their terminal heads' disagreement to ``spread`` (when the planner reads both heads)."""
         horizon, batch, n, adim = actions.shape
         rows = z.repeat_interleave(n, dim=0)  # candidate rows [B * n, L]
-        ret, z_h = self._imagine(rows, actions.reshape(horizon, batch * n, adim))
+        ret, z_h, half_range = self._imagine_with_spread(
+            rows, actions.reshape(horizon, batch * n, adim)
+        )
         scores.copy_(ret.view(batch, n))
         z_end.copy_(z_h.view(batch, n, -1))
+        if half_range is not None:
+            spread.copy_(half_range.view(batch, n))
 
     @torch.no_grad()
     def score(self, obs: Tensor, candidates: Tensor) -> Tensor:
@@ -444,13 +513,32 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
 
     def _imagine(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
         """The deterministic part of the scores ``[R]`` (with the V terminal) and ``z_H``."""
+        return self._imagine_with_spread(z, actions)[:2]
+
+    def _imagine_with_spread(
+        self, z: Tensor, actions: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """:meth:`_imagine` and ``gamma^H |V1 - V2| / 2`` at ``z_H`` ``[R]`` (``None`` unless
+        ``pessimism`` or ``prior_fallback`` reads both heads)."""
         rewards, z = self._rollout(z, actions)  # [H, R] float32, z_H
         discounts = self.gamma ** torch.arange(len(rewards), device=rewards.device)
         # Eq. (6): sum_k gamma^k R(z_{t+k}, a_{t+k}) + gamma^H V(z_{t+H})
-        ret = (discounts.unsqueeze(1) * rewards).sum(0)
+        ret, half_range = (discounts.unsqueeze(1) * rewards).sum(0), None
         if self.terminal == "value":
-            ret = ret + self.gamma**self.horizon * self._value(z).squeeze(-1).float()
-        return ret, z
+            end = self.gamma**self.horizon
+            if self._needs_heads:
+                heads = self._heads(z).squeeze(-1).float()  # [2, R]
+                half_range = (heads[0] - heads[1]).abs() / 2
+                value = (
+                    self._value(z).squeeze(-1).float()
+                    if self.pessimism is None
+                    else (heads.mean(0) - self.pessimism * half_range)
+                )
+                half_range = end * half_range
+            else:
+                value = self._value(z).squeeze(-1).float()
+            ret = ret + end * value
+        return ret, z, half_range
 
     def _protocol_rollout(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
         """Per-step rewards ``[H, R]`` and the final latent, through the world-model protocol."""

@@ -155,6 +155,9 @@ class PlannerConfig:
     num_elites: int = _default(DPGuidedMPPIPlanner, "num_elites")  # [D]
     iterations: int = _default(DPGuidedMPPIPlanner, "iterations")  # [D]
     temperature: float = _default(DPGuidedMPPIPlanner, "temperature")  # [D]
+    score_norm: bool = _default(DPGuidedMPPIPlanner, "score_norm")  # [ours] scale-free weights
+    pessimism: float | None = _default(DPGuidedMPPIPlanner, "pessimism")  # [ours] None: min V
+    prior_fallback: float | None = _default(DPGuidedMPPIPlanner, "prior_fallback")  # [ours]
     min_std: float = _default(DPGuidedMPPIPlanner, "min_std")  # [TD-MPC2] std clamp
     max_std: float = _default(DPGuidedMPPIPlanner, "max_std")  # [TD-MPC2]
     terminal: Literal["value", "q", "none"] = _default(DPGuidedMPPIPlanner, "terminal")
@@ -503,6 +506,8 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("loss.rollout_coef", lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"),
     ("loss.rho", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     ("loss.tau", lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"),
+    ("planner.pessimism", lambda v: v is None or v >= 0, "must be >= 0 (or null)"),
+    ("planner.prior_fallback", lambda v: v is None or v >= 0, "must be >= 0 (or null)"),
     ("optim.lr", lambda v: v > 0, _POSITIVE),
     ("optim.batch_size", lambda v: v > 0, _POSITIVE),
     ("optim.grad_clip", lambda v: v > 0, _POSITIVE),
