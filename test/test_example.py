@@ -229,6 +229,14 @@ def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
     for part in ("rewards", "terminal_vs_reached"):
         assert -1.0 <= report[part]["pearson_within"] <= 1.0
     assert report["gain_best"]["mean"] >= max(report["value"]["gain_top"]["mean"], 0.0)
+    # a perturbation of 1e-6 leaves the 4 executed steps' returns ranked as they were
+    assert report["ceiling_sigma"] == 0.01 and -1.0 <= report["ceiling"] <= 1.0
+    assert report["prior_fallback_rate"] == 0.0
+    fallback = ["planner.prior_fallback=1e9", "ceiling_sigma=1e-6"]
+    assert diagnose_planner.main([ckpt, "states=3", "tail=0", "every=2", *planner, *fallback]) == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["ceiling"] > 0.99
+    assert report["prior_fallback_rate"] == 1.0  # every plan handed to the prior's first draw
     assert diagnose_planner.main([ckpt, "visit=nope"]) == 2
 
 

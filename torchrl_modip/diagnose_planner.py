@@ -1,7 +1,8 @@
 """Does the planner pick better actions than its prior? Eq. (6) scores against true returns.
 
     python -m torchrl_modip.diagnose_planner checkpoint=<path> [states=40] [repeats=2]
-        [tail=200] [every=25] [visit=policy|planner] [seed=0] [planner.<setting>=<value> ...]
+        [tail=200] [every=25] [visit=policy|planner] [seed=0] [ceiling_sigma=0.01]
+        [planner.<setting>=<value> ...]
 
 Why: on hopper-medium the planner acted below one draw of its own DP prior (README, issue 10),
 although with ``recipe=competent`` every candidate it ranks is a draw of that DP. So either its
@@ -17,14 +18,20 @@ discounted with the critic's gamma, averaged over ``repeats`` rollouts. The plan
 built from exactly these proposals (MPPI's elite mean, cold start, per terminal; with the
 configured ``num_elites`` and with all proposals as elites) is rolled out the same way.
 
-Prints one JSON line. Per terminal: ``spearman`` (within a state, scores vs true returns,
-averaged over states), ``gain_top`` (true return of the top-scored candidate minus the mean
-over candidates, i.e. one draw of the DP), ``gain_plan`` (the same for the planner's plan) and
-``gain_plan_all_elites`` (for its plan with every proposal an elite, ``num_elites = N``);
-``gain_best``: the best candidate's (an upper bound, biased up by the rollouts' noise) and
-``noise``/``spread``: the rollouts' standard error against the candidates' spread. Per part of
-Eq. (6): the H-step rewards imagined vs executed, and the terminal ``V(z_H)`` imagined vs
-``V(h(s_H))`` at the reached state vs the tail's return (Pearson pooled, and within a state).
+Prints one JSON line. ``ceiling``: the within-state Spearman between each candidate's true
+return and that of the same candidate with its actions perturbed by ``ceiling_sigma`` (every
+candidate rolled out twice): how well any score could rank the candidates, given how much their
+true returns change under a perturbation no model could resolve (0 skips it).
+``prior_fallback_rate``: the share of states where the configured planner (terminal V) acted
+with its prior's draw (``planner.prior_fallback``). Per terminal: ``spearman`` (within a state,
+scores vs true returns, averaged over states; read it against ``ceiling``), ``gain_top`` (true
+return of the top-scored candidate minus the mean over candidates, i.e. one draw of the DP),
+``gain_plan`` (the same for the planner's plan) and ``gain_plan_all_elites`` (for its plan with
+every proposal an elite, ``num_elites = N``); ``gain_best``: the best candidate's (an upper
+bound, biased up by the rollouts' noise) and ``noise``/``spread``: the rollouts' standard error
+against the candidates' spread. Per part of Eq. (6): the H-step rewards imagined vs executed,
+and the terminal ``V(z_H)`` imagined vs ``V(h(s_H))`` at the reached state vs the tail's return
+(Pearson pooled, and within a state).
 """
 
 from __future__ import annotations
@@ -44,7 +51,8 @@ from torchrl_modip.training import load_agent
 
 USAGE = (
     "usage: python -m torchrl_modip.diagnose_planner checkpoint=<path> [states=40] [repeats=2] "
-    "[tail=200] [every=25] [visit=policy|planner] [seed=0] [planner.<setting>=<value> ...]"
+    "[tail=200] [every=25] [visit=policy|planner] [seed=0] [ceiling_sigma=0.01] "
+    "[planner.<setting>=<value> ...]"
 )
 _VISITS = ("policy", "planner")
 
@@ -63,6 +71,7 @@ _ARGS = {
     "every": positive_int,
     "visit": _visit_by,
     "seed": int,
+    "ceiling_sigma": float,
 }
 _TERMINALS = ("value", "none")
 _ELITES = ("configured", "all")  # the planner's num_elites, and every proposal an elite
@@ -108,8 +117,9 @@ class _Simulators:
 
 
 class _Diagnosis:
-    def __init__(self, agent, cfg, repeats: int, tail: int):
+    def __init__(self, agent, cfg, repeats: int, tail: int, ceiling_sigma: float = 0.0):
         self.agent, self.cfg, self.repeats, self.tail = agent, cfg, repeats, tail
+        self.ceiling_sigma, self.rng = ceiling_sigma, np.random.default_rng(0)
         self.gamma = cfg.loss.gamma
         self.dp = get_chunk_policy(agent.acting_actor)
         self.horizon = cfg.planner.horizon
@@ -126,6 +136,8 @@ class _Diagnosis:
         self.planners = {}
         for terminal, elites in _PLANS:
             settings = {"planner.terminal": terminal}
+            if terminal != "value":  # both read the V heads
+                settings.update({"planner.pessimism": None, "planner.prior_fallback": None})
             if elites == "all":
                 settings["planner.num_elites"] = cfg.planner.num_samples
             self.planners[terminal, elites] = agent.planner(
@@ -184,8 +196,21 @@ class _Diagnosis:
         plans = [self.planners[key].plan(obs_t)[1][0] for key in _PLANS]
         every = torch.cat([self.proposals.chunks[0], torch.stack(plans)]).double().numpy()
         true = self.rollouts(qpos, qvel, every)
-        total = true["head"] + self.gamma**self.horizon * true["tail"]
-        return {"scores": scores, "true": true, "total": total}
+        out = {"scores": scores, "true": true, "total": self._total(true)}
+        if self.ceiling_sigma > 0:
+            perturbed = every.copy()  # the plans' rows are rolled out again, unperturbed
+            noise = self.ceiling_sigma * self.rng.standard_normal(perturbed[: self.n].shape)
+            perturbed[: self.n] = np.clip(perturbed[: self.n] + noise, -1.0, 1.0)
+            out["total_perturbed"] = self._total(self.rollouts(qpos, qvel, perturbed))[: self.n]
+        return out
+
+    def _total(self, true: dict[str, np.ndarray]) -> np.ndarray:
+        return true["head"] + self.gamma**self.horizon * true["tail"]
+
+    @property
+    def prior_fallback_rate(self) -> float:
+        planner = self.planners["value", "configured"]
+        return float(planner.prior_fallback_count) / max(int(planner.plan_count), 1)
 
 
 def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
@@ -206,6 +231,10 @@ def _summary(results: list[dict], n: int, gamma_h: float) -> dict:
             "gain_plan_all_elites": _mean_se(plan["all"]),
         }
     candidates = [r["total"][:n] for r in results]  # [n, repeats] per state
+    if "total_perturbed" in results[0]:
+        out["ceiling"] = _over_states(
+            [spearman(g.mean(1), r["total_perturbed"].mean(1)) for g, r in zip(candidates, results)]
+        )
     out["gain_best"] = _mean_se([g.mean(1).max() - g.mean() for g in candidates])
     repeats = candidates[0].shape[1]
     out["noise"] = (
@@ -290,11 +319,14 @@ def run(
     every: int = 25,
     visit: str = "policy",
     seed: int = 0,
+    ceiling_sigma: float = 0.01,
     planner: dict | None = None,
 ) -> dict:
     _visit_by(visit)
     if tail < 0:
         raise ValueError(f"tail must be >= 0, got {tail}")
+    if ceiling_sigma < 0:
+        raise ValueError(f"ceiling_sigma must be >= 0, got {ceiling_sigma}")
     agent, cfg = load_agent(checkpoint, "cpu")
     cfg = cfg.replace(**(planner or {}))
     if task_info(cfg.task.name).suite != "mujoco":
@@ -302,7 +334,7 @@ def run(
             f"diagnose_planner restores MuJoCo simulator states: it runs on the D4RL MuJoCo "
             f"tasks (hopper, halfcheetah, walker2d), not {cfg.task.name!r}"
         )
-    diag = _Diagnosis(agent, cfg, repeats, tail)
+    diag = _Diagnosis(agent, cfg, repeats, tail, ceiling_sigma)
     visited = _visit(diag, visit, states, every, seed)
     results = []
     for i, (qpos, qvel, obs) in enumerate(tqdm(visited, desc="states")):
@@ -318,6 +350,8 @@ def run(
         "tail": tail,
         "visit": visit,
         "planner": planner or {},
+        "ceiling_sigma": ceiling_sigma,
+        "prior_fallback_rate": diag.prior_fallback_rate,
         **_summary(results, diag.n, cfg.loss.gamma**diag.horizon),
     }
 
