@@ -231,6 +231,38 @@ def test_modip_td_target_terminated_vs_truncated():
     torch.testing.assert_close(out["loss_q"], 0.1 * ((q - expected) ** 2).mean())
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_modip_n_step_targets_by_hand(n):
+    """``td_steps=n``: y_t sums the slice's next min(n, T - t) rewards, then bootstraps from
+    the constant Vbar = 2 with the discount left; a termination ends both (slice 1's step 1)."""
+    world_model, critic = _models()
+    loss = MODIPLoss(world_model, critic, gamma=0.9, td_steps=n)
+    _constant_target_values_(loss, 2.0)
+    horizon = 3
+    terminated = torch.zeros(2, horizon, 1, dtype=torch.bool)
+    terminated[1, 1] = True
+    td = _slice(2, horizon, terminated=terminated, truncated=torch.zeros_like(terminated))
+    r = td["next", "reward"][..., 0]
+    expected = torch.zeros(2, horizon)
+    for b in range(2):
+        for t in range(horizon):
+            ret, disc = 0.0, 1.0
+            for k in range(t, min(t + n, horizon)):
+                ret += disc * r[b, k]
+                disc *= 0.9 * (not terminated[b, k, 0])
+            expected[b, t] = ret + disc * 2.0
+    weights = 0.99 ** torch.arange(horizon) / horizon
+    q = critic.q(world_model.encode(td["observation"]), td["action"])[..., 0]
+    out = loss(td)
+    torch.testing.assert_close(out["td_target"], expected.mean())
+    torch.testing.assert_close(out["loss_q"], 0.1 * (((q - expected) ** 2).mean(0) * weights).sum())
+    if n == 1:  # Eq. (9)
+        one_step = r + 0.9 * 2.0 * (~terminated[..., 0]).float()
+        torch.testing.assert_close(expected, one_step)
+    with pytest.raises(ValueError, match="td_steps"):
+        MODIPLoss(world_model, critic, td_steps=0)
+
+
 def test_modip_losses_by_hand_single_step():
     """T = 1: Eqs. (7), (8), (10), (15) reduce to plain batch means."""
     world_model, critic = _models()

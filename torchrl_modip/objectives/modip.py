@@ -76,6 +76,21 @@ def value_advantage_loss(
     return torch.where(x >= 0, (x + advantage) ** 2, x**2 + advantage**2)  # Eqs. (11)-(12)
 
 
+def _n_step_target(
+    reward: Tensor, alive: Tensor, bootstrap: Tensor, gamma: float, n: int
+) -> Tensor:
+    """``[B, T, 1]`` n-step targets within each slice from its rewards, ``1 - d`` and the
+    bootstrap values at every next state (``MODIPLoss(td_steps=n)``)."""
+    horizon, targets = reward.shape[1], []
+    for t in range(horizon):
+        ret, discount = torch.zeros_like(reward[:, 0]), torch.ones_like(reward[:, 0])
+        for k in range(t, min(t + n, horizon)):
+            ret = ret + discount * reward[:, k]
+            discount = discount * gamma * alive[:, k]  # no reward or value after a termination
+        targets.append(ret + discount * bootstrap[:, k])
+    return torch.stack(targets, 1)
+
+
 class MODIPLoss(LossModule):
     r"""World-model + critic loss of MODIP, Eq. (3).
 
@@ -93,6 +108,12 @@ class MODIPLoss(LossModule):
         rho, rho_means, indicator_vs: App. D's "gradient reduction varrho" and which reading of
             Eqs. (13)–(14) applies it (see :func:`value_advantage_loss`; the defaults follow
             AFU's code: ``rho = 0.8`` of V's gradient is kept, the indicator compares with ``y``).
+        td_steps: ``n`` of the TD target. ``1`` (the paper's Eq. (9)) bootstraps from the next
+            state. ``n > 1`` sums the slice's next ``n`` rewards before bootstrapping,
+            ``y_t = sum_{k<m} gamma^k r_{t+k} + gamma^m (1 - d) Vbar(hbar(s_{t+m}))`` with
+            ``m = min(n, T - t)`` (the slice's end truncates the sum): the value reaches the
+            returns' scale in fewer updates, at the price of bootstrapping the behaviour's own
+            rewards (the target is no longer independent of the policy that made the data).
         policy_coupled: use the policy-coupled target of Table 4's ablation,
             ``y = r + gamma (1 - d) Qbar(zbar', a')`` with ``a'`` the first action of a chunk
             sampled from ``actor`` at ``zbar' = hbar(s')``.
@@ -185,6 +206,7 @@ class MODIPLoss(LossModule):
         rho: float = 0.8,
         rho_means: str = "kept",
         indicator_vs: str = "target",
+        td_steps: int = 1,
         policy_coupled: bool = False,
         actor: nn.Module | None = None,
     ) -> None:
@@ -204,6 +226,9 @@ class MODIPLoss(LossModule):
         self.rho = rho
         self.rho_means, self.indicator_vs = rho_means, indicator_vs
         _check_reading(rho, rho_means, indicator_vs)
+        if td_steps < 1:
+            raise ValueError(f"MODIPLoss: td_steps must be >= 1, got {td_steps}")
+        self.td_steps = td_steps
         self.policy_coupled = policy_coupled
         # Queried, not trained: kept out of the module tree (see class docstring).
         self.__dict__["chunk_policy"] = None if actor is None else get_chunk_policy(actor)
@@ -247,8 +272,11 @@ class MODIPLoss(LossModule):
                 bootstrap = self.critic.q(next_z, next_action)
             else:
                 bootstrap = self.critic.v(next_z).min(0).values
+        alive = 1 - terminated.to(reward.dtype)
+        if self.td_steps > 1:
+            return _n_step_target(reward, alive, bootstrap, self.gamma, self.td_steps)
         # Eq. (9): policy-independent TD target (coupled variant: Qbar(zbar', pi(zbar')) instead)
-        return reward + self.gamma * (1 - terminated.to(reward.dtype)) * bootstrap
+        return reward + self.gamma * alive * bootstrap
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         if tensordict.ndim != 2:

@@ -193,6 +193,7 @@ class LossConfig:
     rho_means: Literal["kept", "reduced"] = _default(MODIPLoss, "rho_means")  # [AFU]
     indicator_vs: Literal["target", "q"] = _default(MODIPLoss, "indicator_vs")  # [AFU]
     tau: float = 0.01  # [TD-MPC2] (the paper gives none)
+    td_steps: int = _default(MODIPLoss, "td_steps")  # [D] Eq. (9); n > 1: n-step targets [ours]
     policy_coupled_targets: bool = _default(MODIPLoss, "policy_coupled")
 
 
@@ -506,6 +507,7 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("loss.rollout_coef", lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"),
     ("loss.rho", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     ("loss.tau", lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"),
+    ("loss.td_steps", lambda v: v >= 1, "must be >= 1"),
     ("planner.pessimism", lambda v: v is None or v >= 0, "must be >= 0 (or null)"),
     ("planner.prior_fallback", lambda v: v is None or v >= 0, "must be >= 0 (or null)"),
     ("optim.lr", lambda v: v > 0, _POSITIVE),

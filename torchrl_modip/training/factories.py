@@ -68,6 +68,7 @@ def make_model_loss(cfg: TrainConfig, agent: MODIPAgent) -> tuple[MODIPLoss, Sof
         rho=loss.rho,
         rho_means=loss.rho_means,
         indicator_vs=loss.indicator_vs,
+        td_steps=loss.td_steps,
         policy_coupled=loss.policy_coupled_targets,
         actor=agent.actor if loss.policy_coupled_targets else None,
     )
