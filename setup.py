@@ -25,13 +25,16 @@ setup(
         "robosuite>=1.5.1,<1.6",
         "mink>=1.2,<1.3",
         "h5py>=3.8",
+        "numpy>=1.26",
+        "scipy>=1.11",  # scripted Lift demonstrator's rotations
+        "omegaconf>=2.3,<2.4",  # Hydra's config objects, read directly
         "tqdm>=4.60",
         "matplotlib>=3.7",
         "PyYAML>=6.0",
     ],
     entry_points={"console_scripts": ["torchrl-modip-train = torchrl_modip.train:main"]},
     extras_require={
-        "test": ["pytest>=8", "ruff>=0.6"],
+        "test": ["pytest>=8", "pytest-timeout>=2.3", "ruff>=0.6"],
         # TorchRL's TensorboardLogger, MLFlowLogger (SQLite store) and WandbLogger (offline ok)
         "loggers": ["tensorboard>=2.20,<3", "mlflow>=3.10,<4", "wandb>=0.31,<0.32"],
         # online.collector=ray: TorchRL's RayCollector (ray 2.61.0 measured with torch 2.13.0)

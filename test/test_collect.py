@@ -82,6 +82,7 @@ def test_kitchen_keeps_minari_dict_layout_and_env_observation(tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.robosuite
 def test_robosuite_lift(tmp_path):
     collect("lift", "test/lift/random-v0", 1, root=tmp_path)
     td = load_minari("test/lift/random-v0", root=tmp_path)

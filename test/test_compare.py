@@ -22,7 +22,6 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_modip.baselines import make_replay_buffer, rlpd
-from torchrl_modip.collect import collect
 from torchrl_modip.data import dataset_fingerprint, load_minari
 from torchrl_modip.evaluate import run as evaluate
 from torchrl_modip.runtime import RunStopped
@@ -32,9 +31,10 @@ from torchrl_modip.training.config import TrainConfig
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import compare  # noqa: E402
+from conftest import HOPPER_DATASET  # noqa: E402
 from test_training import TINY  # noqa: E402
 
-DATASET = "test/hopper/random-v0"
+DATASET = HOPPER_DATASET  # recorded by conftest.minari_root
 # RLPD shrunk to seconds: tiny nets and batches, UTD 1, 20-step episodes.
 RLPD_TINY = [
     "hidden=[16,16]",
@@ -57,13 +57,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
-
-
-@pytest.fixture(scope="module")
-def minari_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("minari")
-    collect("hopper", DATASET, 6, root=root, seed=0)
-    return root
 
 
 def _transitions(n: int, value: float, obs_dim: int = 3) -> TensorDict:

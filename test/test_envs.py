@@ -129,6 +129,7 @@ def test_kitchen_observation_layout(envs):
     assert obs[KITCHEN_OBS_SLICES["object_qpos"]][22 - 9] == pytest.approx(data.qpos[22], abs=1e-2)
 
 
+@pytest.mark.robosuite
 @pytest.mark.parametrize("task", ROBOSUITE)
 def test_robosuite_obs_is_robomimic_low_dim(envs, task):
     env = envs(task)
@@ -144,6 +145,7 @@ def test_robosuite_obs_is_robomimic_low_dim(envs, task):
     assert obs.shape == ({"lift": 19, "can": 23, "square": 23}[task],)
 
 
+@pytest.mark.robosuite
 def test_lift_success_is_rewarded_and_terminates(envs):
     env = envs("lift")
     td = env.reset()

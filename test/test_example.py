@@ -17,11 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from test_training import TINY_SIZES
+from conftest import HOPPER_DATASET, TINY_SIZES
 
 from torchrl_modip import diagnose, diagnose_planner, train
 from torchrl_modip import evaluate as evaluate_cli
-from torchrl_modip.collect import collect
 
 ROOT = Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "examples" / "modip_d4rl.py"
@@ -30,15 +29,8 @@ TINY = ["preset=smoke", *TINY_SIZES]
 ENV = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
 
 
-@pytest.fixture(scope="module")
-def minari_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("minari")
-    collect("hopper", "test/hopper/random-v0", 6, root=root, seed=0)
-    return root
-
-
 def data_args(root: Path) -> list[str]:
-    return [f"task.dataset_root={root}", "task.dataset=test/hopper/random-v0"]
+    return [f"task.dataset_root={root}", f"task.dataset={HOPPER_DATASET}"]
 
 
 @pytest.mark.parametrize(
@@ -48,6 +40,7 @@ def data_args(root: Path) -> list[str]:
         (["planner.num_samples=abc"], "planner.num_samples: expected an integer"),
     ],
 )
+@pytest.mark.integration
 def test_bad_override_one_line_subprocess(args, expected):
     out = subprocess.run(
         [sys.executable, str(SCRIPT), *args], capture_output=True, text=True, env=ENV, timeout=120
@@ -111,6 +104,7 @@ def _csv_steps(run_dir: Path, name: str) -> list[int]:
     return [int(line.split(",")[0]) for line in path.read_text().splitlines()]
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("collector", ["sync", "async"])
 def test_resume_after_sigkill(minari_root, tmp_path, collector):
     run_dir = tmp_path / "run"
@@ -272,6 +266,8 @@ def test_custom_loop_example():
 
 
 @pytest.mark.slow
+@pytest.mark.integration
+@pytest.mark.timeout(1200)  # its subprocess alone may take the default 900 s
 def test_smoke_preset_as_shipped(minari_root, tmp_path):
     """The smoke preset with no size overrides (about 2 minutes on 2 cores)."""
     start = time.time()

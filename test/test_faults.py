@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
-from test_training import TINY, hopper_cfg, minari_root  # noqa: F401 (fixture)
+from test_training import TINY, hopper_cfg
 from torch import nn
 from torchrl.envs import Transform
 
@@ -261,6 +261,7 @@ RAY = pytest.param(
     "ray",
     marks=[
         pytest.mark.slow,
+        pytest.mark.ray,
         pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs Ray"),
     ],
 )

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 from test_faults import resume, stopped_run
-from test_training import minari_root  # noqa: F401 (fixture)
 
 STEPS = [20, 40]  # train/* of the tiny run: online.log_every=20, 40 online steps, stopped at 20
 

@@ -10,14 +10,14 @@ import functools
 import pytest
 import torch
 from test_faults import csv_steps, resume, stopped_run
-from test_training import TINY, compose_cfg, minari_root  # noqa: F401 (fixture)
+from test_training import TINY, compose_cfg
 
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.trainer import _make_collect_env
 
 ray = pytest.importorskip("ray")
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.integration]
 
 
 def first_param(module: torch.nn.Module) -> torch.Tensor:

@@ -18,6 +18,8 @@ from torchrl_modip.data.scripted_lift import ScriptedLiftPolicy, main
 from torchrl_modip.envs import make_env, make_gym_env
 from torchrl_modip.training import TrainConfig, load_task_dataset
 
+pytestmark = pytest.mark.robosuite
+
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 

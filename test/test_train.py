@@ -14,10 +14,9 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-from test_training import TINY_SIZES
+from conftest import TINY_SIZES
 
 from torchrl_modip import train
-from torchrl_modip.collect import collect
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = dict(os.environ, OMP_NUM_THREADS="1", OMP_WAIT_POLICY="PASSIVE")
@@ -31,14 +30,6 @@ TINY = [
     "task.download=false",
     "task.collect_episodes=1",
 ]
-
-
-@pytest.fixture(scope="module")
-def minari_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("minari")
-    collect("hopper", "test/hopper/random-v0", 6, root=root, seed=0)
-    collect("walker2d", "test/walker2d/random-v0", 2, root=root, seed=0)
-    return root
 
 
 def hopper_args(root: Path, tmp_path: Path) -> list[str]:
@@ -83,6 +74,7 @@ def test_sweep_checks_every_job_before_the_first_runs(args, expected, tmp_path, 
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.integration
 def test_sweep_one_run_directory_per_job(minari_root, tmp_path):
     cmd = [sys.executable, "-m", "torchrl_modip.train", "-m", "seed=0,1"]
     out = subprocess.run(
@@ -101,6 +93,8 @@ def test_sweep_one_run_directory_per_job(minari_root, tmp_path):
 
 
 # ------------------------------------------------------------------ the installed package
+@pytest.mark.packaging
+@pytest.mark.integration
 def test_installed_wheel_trains_from_another_directory(minari_root, tmp_path):
     """``pip install <wheel>`` (not editable) in a fresh venv: configs come from the package."""
     src = tmp_path / "src"  # a copy: building in the checkout would leave build/ behind

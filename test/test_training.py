@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from conftest import TINY
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -49,43 +50,10 @@ from torchrl_modip.training.config import PlannerConfig, TaskConfig
 from torchrl_modip.training.trainer import _make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
-# Shrinks the smoke preset's sizes so each run takes seconds on one thread (every test module
-# that trains starts from these).
-TINY_SIZES = [
-    "offline.model_steps=10",
-    "offline.bc_steps=10",
-    "eval.episodes=1",
-    "task.max_episode_steps=20",
-    "optim.batch_size=8",
-    "planner.num_samples=16",
-    "planner.num_elites=4",
-    "planner.num_prior_samples=4",
-    "planner.iterations=1",
-    "progress=false",
-]
-TINY = [
-    *TINY_SIZES,
-    "online.total_steps=40",
-    "online.frames_per_batch=20",
-    "eval.every=40",
-    "offline.checkpoint_every=20",
-    "offline.log_every=20",
-    "online.checkpoint_every=20",
-    "online.log_every=20",
-]
-
-
 def compose_cfg(*overrides: str) -> TrainConfig:
     with initialize_config_dir(str(CONFIG_DIR), version_base=None):
         cfg = compose("config", overrides=list(overrides))
     return TrainConfig.from_dict(OmegaConf.to_container(cfg, resolve=True))
-
-
-@pytest.fixture(scope="module")
-def minari_root(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("minari")
-    collect("hopper", "test/hopper/random-v0", 6, root=root, seed=0)
-    return root
 
 
 def hopper_cfg(root: Path, tmp_path: Path, *overrides: str) -> TrainConfig:

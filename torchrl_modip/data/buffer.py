@@ -145,6 +145,31 @@ class OfflineOnlineBuffer:
     Sampled TensorDicts hold the stored TED entries exactly as stored (the sampler writes no
     truncation marks) plus ``"is_online"`` (bool ``[batch_size, slice_len, 1]``). Rows are
     ordered offline first, then online; ``sampler`` decides how each part picks them.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_modip.data import OfflineOnlineBuffer
+        >>> n, flag = 40, torch.zeros(40, 1, dtype=torch.bool)
+        >>> nxt = TensorDict(
+        ...     observation=torch.randn(n, 11), reward=torch.randn(n, 1),
+        ...     terminated=flag, truncated=flag, done=flag, batch_size=[n],
+        ... )
+        >>> offline = TensorDict(
+        ...     observation=torch.randn(n, 11), action=torch.zeros(n, 3),
+        ...     episode=torch.arange(n) // 10, next=nxt, batch_size=[n],
+        ... )  # 4 episodes of 10 steps
+        >>> buffer = OfflineOnlineBuffer(
+        ...     offline, online_capacity=100, slice_len=5, batch_size=8,
+        ...     beta0=0.25, beta_final=0.5, beta_steps=10, seed=0,
+        ... )
+        >>> buffer.sample(0).batch_size, buffer.num_online(0)  # no online data yet
+        (torch.Size([8, 5]), 0)
+        >>> buffer.extend(offline[:20].clone())  # one env's batch of 20 steps
+        >>> buffer.num_online(0), buffer.num_online(10)  # round(beta(t) * 8)
+        (2, 4)
+        >>> int(buffer.sample(10)["is_online"][:, 0].sum())
+        4
     """
 
     def __init__(

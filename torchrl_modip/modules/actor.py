@@ -220,7 +220,19 @@ def make_diffusion_actor(
 ) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` over a new :class:`DiffusionChunkPolicy` (``policy_kwargs``:
     its ``chunk``, ``denoising_steps``, ``hidden``, ``blocks``, ``dropout``, ``emb_dim``,
-    with its defaults)."""
+    with its defaults).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_modip.modules import make_diffusion_actor
+        >>> actor = make_diffusion_actor(11, 3, chunk=4, denoising_steps=5, hidden=64)
+        >>> td = actor(TensorDict(observation=torch.randn(2, 11), batch_size=[2]))
+        >>> td["action"].shape, td["action_chunk"].shape  # the chunk's first action is executed
+        (torch.Size([2, 3]), torch.Size([2, 4, 3]))
+        >>> bool(td["action_chunk"].abs().max() <= 1)
+        True
+    """
     policy = DiffusionChunkPolicy(cond_dim, action_dim, **policy_kwargs)
     return make_chunk_actor(policy, in_key=in_key, spec=spec)
 

@@ -33,6 +33,18 @@ class Critic(TensorDictModuleBase):
 
     TensorDict face: reads ``"latent"``, ``"action"``; writes ``"state_action_value"`` (Q) and
     ``"state_value"`` (``value(z)``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_modip.modules import Critic
+        >>> critic = Critic(latent_dim=50, action_dim=3, mlp_dim=64)
+        >>> z, a = torch.randn(8, 50), torch.zeros(8, 3)
+        >>> critic.v(z).shape, critic.value(z).shape  # two V heads; value = their min
+        (torch.Size([2, 8, 1]), torch.Size([8, 1]))
+        >>> td = critic(TensorDict(latent=z, action=a, batch_size=[8]))
+        >>> td["state_action_value"].shape, td["state_value"].shape
+        (torch.Size([8, 1]), torch.Size([8, 1]))
     """
 
     def __init__(

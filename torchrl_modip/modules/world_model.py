@@ -34,6 +34,20 @@ class LatentWorldModel(TensorDictModuleBase):
     :meth:`encode`, :meth:`next`, :meth:`reward`, :meth:`reward_logits` and
     :meth:`next_and_reward` (one ``[z, a]`` concatenation for both heads — the cheapest call
     per imagined step). The EMA target encoder lives in the loss (``convert_to_functional``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_modip.modules import LatentWorldModel
+        >>> world_model = LatentWorldModel(obs_dim=11, action_dim=3, mlp_dim=64)
+        >>> td = world_model(TensorDict(observation=torch.randn(8, 11), batch_size=[8]))
+        >>> td["latent"].shape
+        torch.Size([8, 50])
+        >>> z_next, reward = world_model.next_and_reward(td["latent"], torch.zeros(8, 3))
+        >>> z_next.shape, reward.shape
+        (torch.Size([8, 50]), torch.Size([8, 1]))
+        >>> bool((reward == 0).all())  # zero-initialised reward head
+        True
     """
 
     def __init__(

@@ -53,6 +53,23 @@ class DiffusionBCLoss(LossModule):
     Input: a TensorDict of batch ``[B]`` with these keys; not modified. A missing key raises a
     ``KeyError`` that names it. Output: ``loss_diffusion`` and, with a ``reg_actor``,
     ``loss_diffusion_reg`` (already multiplied by ``reg_coef``); their sum is Eq. (5).
+
+    Examples:
+        >>> import copy
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_modip.modules import make_diffusion_actor
+        >>> from torchrl_modip.objectives import DiffusionBCLoss
+        >>> actor = make_diffusion_actor(11, 3, chunk=4, hidden=64)
+        >>> loss = DiffusionBCLoss(actor, reg_actor=copy.deepcopy(actor), reg_coef=0.5)
+        >>> loss.set_keys(cond="observation", reg_cond="observation")
+        >>> batch = TensorDict(
+        ...     observation=torch.randn(8, 11), action_chunk=torch.zeros(8, 4, 3), batch_size=[8]
+        ... )
+        >>> out = loss(batch)
+        >>> sorted(out.keys())
+        ['loss_diffusion', 'loss_diffusion_reg']
+        >>> (out["loss_diffusion"] + out["loss_diffusion_reg"]).backward()  # Eq. (5)
     """
 
     @dataclass

@@ -132,6 +132,32 @@ class MODIPLoss(LossModule):
     Target parameters: ``target_world_model_params`` (only its encoder is read) and
     ``target_critic_params`` (its V heads; its Q net too when ``policy_coupled``), updated by
     ``torchrl.objectives.SoftUpdate(loss, tau=...)``. Gradient clipping is left to the trainer.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_modip.modules import Critic, LatentWorldModel
+        >>> from torchrl_modip.objectives import MODIPLoss
+        >>> world_model = LatentWorldModel(11, 3, mlp_dim=64)
+        >>> loss = MODIPLoss(world_model, Critic(50, 3, mlp_dim=64))
+        >>> target_update = SoftUpdate(loss, tau=0.01)
+        >>> B, T = 4, 3  # 4 slices of 3 consecutive steps
+        >>> nxt = TensorDict(
+        ...     observation=torch.randn(B, T, 11),
+        ...     reward=torch.randn(B, T, 1),
+        ...     terminated=torch.zeros(B, T, 1, dtype=torch.bool),
+        ...     batch_size=[B, T],
+        ... )
+        >>> slices = TensorDict(
+        ...     observation=torch.randn(B, T, 11), action=torch.zeros(B, T, 3), next=nxt,
+        ...     batch_size=[B, T],
+        ... )
+        >>> out = loss(slices)
+        >>> sorted(key for key in out.keys() if key.startswith("loss_"))
+        ['loss_consistency', 'loss_q', 'loss_reward', 'loss_value']
+        >>> loss.total(out).backward()  # Eq. (3)
+        >>> target_update.step()
     """
 
     @dataclass

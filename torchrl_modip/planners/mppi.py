@@ -165,6 +165,25 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         fallback_count: number of (env, call) pairs for which, in some iteration, every candidate
             had a non-finite return; those envs act with the prior's first sequence (or the
             warm-start plan without a prior) instead.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_modip.modules import Critic, LatentWorldModel, make_diffusion_actor
+        >>> from torchrl_modip.planners import DPGuidedMPPIPlanner
+        >>> world_model, critic = LatentWorldModel(11, 3, mlp_dim=64), Critic(50, 3, mlp_dim=64)
+        >>> prior = make_diffusion_actor(50, 3, chunk=4, hidden=64, in_key="latent")
+        >>> planner = DPGuidedMPPIPlanner(
+        ...     world_model, critic, Bounded(-1.0, 1.0, shape=(3,)), prior=prior,
+        ...     num_samples=32, num_prior_samples=8, num_elites=4, iterations=2,
+        ... )
+        >>> td = planner(TensorDict(observation=torch.randn(2, 11), batch_size=[2]))
+        >>> td["action"].shape, td["planner_mean"].shape  # first action; the warm start
+        (torch.Size([2, 3]), torch.Size([2, 4, 3]))
+
+        As a collector's policy, ``env.append_transform(planner.make_primer())`` carries the
+        per-env warm start across steps (``examples/custom_loop.py``).
     """
 
     def __init__(
