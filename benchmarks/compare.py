@@ -57,7 +57,7 @@ status: 0 when every run finished, 1 when some did not (the table then says whic
 missing), 2 on a bad argument.
 
 ``mode=reread``: ten evaluation episodes per point swing too widely to rank methods on a
-sparse task (README, "Scripted Lift"), so each finished run's final checkpoint is read again
+sparse task (docs/results.md), so each finished run's final checkpoint is read again
 over ``reread_episodes`` episodes on reset seeds ``reread_seed + i`` that no run saw, the same
 for every run, in each of its method's modes (``torchrl_modip.evaluate``; the BC policy of
 ``modip`` and ``prior_mlp`` runs too). Each read-out is kept beside the run and in
@@ -152,13 +152,13 @@ class GridConfig:
     last_evals: int = 2
     max_episode_steps: int | None = None
     # MODIP and the MLP prior: the quick sizes, 20k model updates (on hopper the critic ranks the
-    # data's states after 20k, not after the preset's 3k; docs/evidence.md "Hopper-medium, the
-    # first dataset"), competent data.
+    # data's states after 20k, not after the preset's 3k; docs/history.md "2.1 After
+    # pretraining"), competent data.
     modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
     rlpd: tuple[str, ...] = ("utd=5",)
     grid_dir: str = "runs/compare"
     # A folder to commit: each finished run's results.json (a few kB) stamped with the data's
-    # fingerprint, so a grid too long for one machine is finished on others (README).
+    # fingerprint, so a grid too long for one machine is finished on others (docs/results.md).
     results_dir: str | None = None
     dataset_fingerprint: str | None = None  # refuse other data than the grid's results were on
     mode: str = "run"
@@ -327,7 +327,8 @@ def grid_fingerprint(cfg: GridConfig) -> str:
     if other:
         raise ValueError(
             f"{cfg.dataset} has fingerprint {found}, but {other} name other data: results on "
-            "other data are not these results. Remake the dataset with the README's commands "
+            "other data are not these results. Remake the dataset with the commands of "
+            "docs/results.md "
             "(the grid file names them) or give the grid another results_dir"
         )
     return found
@@ -446,7 +447,8 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
     """``(rows, curves, missing)`` over the finished runs: per label the final metric of each
     seed, the mean of its last ``last_evals`` online evaluations (one evaluation of 10 episodes
-    swings widely: README, "What the DP-alone number measures") and the wall time; per label
+    swings widely: docs/history.md, "3.4 What one checkpoint's DP-alone number measures") and
+    the wall time; per label
     ``{env_steps: [metric per seed]}``; ``missing`` names unfinished runs."""
     finals: dict[str, list[float]] = {}
     lasts: dict[str, list[float]] = {}

@@ -3,8 +3,8 @@
 TD-MPC2 (https://github.com/nicklashansen/tdmpc2) is not vendored: ``--tdmpc2`` names its
 ``tdmpc2/`` source folder (the one holding ``tdmpc2.py``, ``common/`` and ``config.yaml``), e.g.
 
-    git --git-dir=<bare tdmpc2 clone> archive HEAD | tar -x -C /work/tdmpc2_src
-    OMP_NUM_THREADS=1 python benchmarks/tdmpc2_update.py --tdmpc2 /work/tdmpc2_src/tdmpc2
+    git clone https://github.com/nicklashansen/tdmpc2 <dir>
+    OMP_NUM_THREADS=1 python benchmarks/tdmpc2_update.py --tdmpc2 <dir>/tdmpc2
 
 Both run eager float32 on CPU, 1 thread by default, interleaved round by round in one process
 (the order alternates between rounds), timed with thread CPU time (robust to a loaded machine;

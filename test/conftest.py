@@ -1,5 +1,5 @@
 """Shared test layers: the small datasets every training test reads (recorded once per test
-session with the real envs and Minari), the tiny config overrides that make a run take seconds,
+run with the real envs and Minari), the tiny config overrides that make a run take seconds,
 and the markers' behaviour (``gpu`` tests are skipped without CUDA).
 
 Markers (registered in ``pyproject.toml``): ``slow`` (minutes; left out of the README's test
@@ -51,7 +51,7 @@ TINY = [
 def minari_root(tmp_path_factory) -> Path:
     """A Minari root holding ``test/hopper/random-v0`` (6 random-policy episodes, seed 0) and
     ``test/walker2d/random-v0`` (2 episodes): real Minari datasets recorded by ``collect``.
-    Shared by the whole session, so tests read it and never write into it."""
+    Shared by every test of the run, so tests read it and never write into it."""
     root = tmp_path_factory.mktemp("minari")
     collect("hopper", HOPPER_DATASET, 6, root=root, seed=0)
     collect("walker2d", WALKER_DATASET, 2, root=root, seed=0)

@@ -367,7 +367,7 @@ def test_grid_rejects_unknown_keys_and_methods(capsys):
 
 @pytest.mark.parametrize("path", sorted((ROOT / "benchmarks" / "grids").glob("*.yaml")))
 def test_shipped_grids_compose(path, tmp_path):
-    """Each grid file of the README parses, and the MODIP run it launches is a valid config
+    """Each shipped grid file parses, and the MODIP run it launches is a valid config
     with the budget, evaluation and recipe the file names (run directories under tmp_path: a
     grid run in the checkout, with its checkpoints, would change the commands)."""
     grid = compare.parse_grid([f"grid={path}", f"grid_dir={tmp_path}"])

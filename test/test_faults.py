@@ -1,4 +1,4 @@
-"""Faults lose no work (issue 13): SIGTERM/SIGINT, corrupt or wrong-version checkpoints,
+"""Faults lose no work (docs/faults.md): SIGTERM/SIGINT, corrupt or wrong-version checkpoints,
 unwritable run directories and failed writes, non-finite updates, envs that raise, copied
 run directories. Each test injects the fault into a tiny real run (test_training's configs)."""
 

@@ -1,4 +1,4 @@
-"""TorchRL's TensorBoard, MLflow and W&B (offline) loggers used for real (issue 12.1): a short
+"""TorchRL's TensorBoard, MLflow and W&B (offline) loggers used for real: a short
 run stopped by SIGTERM and resumed logs each step once, read back with each library's own
 reader. Needs ``pip install -e ".[loggers]"``."""
 

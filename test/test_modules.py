@@ -217,7 +217,7 @@ def test_actor_interface(factory, kwargs):
 
 @pytest.mark.parametrize("factory,kwargs", SMALL_ACTORS)
 def test_actor_without_its_condition_key_names_it(factory, kwargs):
-    """Issue 9.6: an actor reading ``"observation"`` fed a TD with ``"latent"`` only says so."""
+    """An actor reading ``"observation"`` fed a TD with ``"latent"`` only says so."""
     actor = factory(LAT, ACT, **kwargs)
     td = TensorDict(latent=torch.randn(2, LAT), batch_size=[2])
     for call in (actor, actor.get_dist):

@@ -542,7 +542,7 @@ def test_value_advantage_reading_learns_optimal_value():
     """With the default reading of rho (AFU's code), V ends within 12.5 % of V* = 2.
 
     The literal reading of Eqs. (13)-(14) (``rho_means="reduced", indicator_vs="q"``) reaches
-    about 1.6 with the same budget (README, "Which reading of rho").
+    about 1.6 with the same budget (docs/design.md, "Which reading of ρ").
     """
     value = _bandit_value()
     assert abs(value - 2.0) <= 0.125 * 2.0, value

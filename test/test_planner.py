@@ -450,7 +450,7 @@ def test_prior_condition_reads_the_root_observation_only():
 
 
 def test_missing_observation_key_names_it():
-    """Issue 9.6: a TD without the observation key fails with a ``KeyError`` that names it."""
+    """A TD without the observation key fails with a ``KeyError`` that names it."""
     planner = _planner(observation_key="obs")
     td = TensorDict(observation=X0, batch_size=[1])
     for call in (planner, planner.planning):
@@ -624,7 +624,7 @@ def test_collector_on_halfcheetah(batched):
 
 
 def test_planner_pickles_and_serves_a_multi_process_collector_after_a_collector():
-    """Issue 9.5: evaluate with a ``Collector``, then pickle the planner, save it and hand it to a
+    """Evaluate with a ``Collector``, then pickle the planner, save it and hand it to a
     ``MultiSyncCollector`` (the collector registers itself with its policy by weak reference)."""
     planner = _small_modip_planner()
     make = functools.partial(make_env, "halfcheetah", seed=0)

@@ -1,4 +1,4 @@
-"""online.collector=ray (issue 11, part 4): TorchRL's RayCollector on a local Ray started by the
+"""online.collector=ray: TorchRL's RayCollector on a local Ray started by the
 run, one actor per env, weights sent to every actor after each update round, and a tiny
 trainer run that stops (SIGTERM) and resumes to the same final env step. Slow: each test starts
 and stops a local Ray (20-40 s on a busy 2-core machine)."""

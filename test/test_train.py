@@ -1,5 +1,5 @@
 """``python -m torchrl_modip.train``: the installed entry point (a wheel in a fresh venv), Hydra's
-flags and sweeps, and the inputs it refuses before any work (issues 12.2, 12.3, 13)."""
+flags and sweeps, and the inputs it refuses before any work."""
 
 from __future__ import annotations
 

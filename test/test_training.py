@@ -275,7 +275,7 @@ def _check_run(run_dir: Path, results: dict, total_steps: int) -> None:
 
 def test_a_factory_swaps_one_part(minari_root, tmp_path):
     """``Factories(make_optimizers=...)`` replaces the optimizers only: the updates step and
-    clip the swapped ones' parameters, every other part is the default factories' (issue 12.4)."""
+    clip the swapped ones' parameters, every other part is the default factories'."""
     built = []
 
     def sgd(cfg, model_loss, actor):

@@ -6,7 +6,7 @@ Why: the planner scores candidates with Eq. (6), whose terminal ``gamma^H V(z_H)
 H predicted rewards by far; a critic that does not yet rank states by their return makes that
 term noise, and the planner then acts worse than its own prior. On hopper-medium the quick
 preset's 3k pretraining updates left V uncorrelated with the returns (Spearman -0.03), 20k
-gave 0.76 (README, "The comparison grid").
+gave 0.76 (docs/history.md, "2.1 After pretraining").
 
 For up to ``states`` states of the checkpoint's offline dataset (drawn with ``seed``), it
 compares ``min_j V_j(h(s))`` (the planner's terminal value) and ``Q(h(s), a)`` with the

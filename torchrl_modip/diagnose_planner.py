@@ -3,7 +3,7 @@
     python -m torchrl_modip.diagnose_planner checkpoint=<path> [states=40] [repeats=2]
         [tail=200] [every=25] [visit=policy|planner] [seed=0] [planner.<setting>=<value> ...]
 
-Why: on hopper-medium the planner acted below one draw of its own DP prior (README, issue 10),
+Why: on hopper-medium the planner acted below one draw of its own DP prior (docs/results.md),
 although with ``recipe=competent`` every candidate it ranks is a draw of that DP. So either its
 scores do not rank the DP's draws by their true return, or MPPI's elite mean loses what the
 ranking found. This measures both, on the MuJoCo tasks (their simulator state can be restored).

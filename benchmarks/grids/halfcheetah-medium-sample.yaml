@@ -1,7 +1,7 @@
 # python benchmarks/compare.py grid=benchmarks/grids/halfcheetah-medium-sample.yaml  [mode=report]
 # The halfcheetah-medium grid's MODIP run with one change: the planner executes one elite drawn
 # by its weight (planner.readout=sample, TD-MPC2's read-out) instead of App. A's weighted mean,
-# which acts at a third of BC there at online step 0 (docs/evidence.md "Halfcheetah-medium at
+# which acts at a third of BC there at online step 0 (docs/history.md "2.7 Halfcheetah-medium at
 # online step 0"). Same data, seeds, budget and evaluation, so the same model stage and BC as the
 # default grid's run of each seed (the read-out only acts online; compare the BC numbers). The
 # control's DP and the baselines never learn from MODIP's planner: their rows are the default

@@ -3,17 +3,17 @@
 task: lift
 dataset: datasets/lift_scripted10.hdf5
 grid_dir: runs/compare/lift-scripted
-# Finished runs' results (committed) and the data they are on: the scripted_lift command of the
-# README prints this fingerprint (its recording is deterministic).
+# Finished runs' results (committed) and the data they are on: the scripted_lift command of
+# docs/results.md prints this fingerprint (its recording is deterministic).
 results_dir: benchmarks/results/lift-scripted
 dataset_fingerprint: 07d6e5fcf625ae98
-# 5k online env steps (the issue fixes 20k for the dense tasks only): 3 seeds of every method fit
-# one session on this 2-core machine (README "Scripted Lift"). Demos succeed in 25-45 steps.
+# 5k online env steps (20k are for the dense tasks): 3 seeds of every method take about 4
+# run-hours on CPU (docs/history.md "4. The 10-demo Lift grid"). Demos succeed in 25-45 steps.
 total_steps: 5000
 eval_every: 2500
 # The preset's own 3k model updates (hopper's 20k were for a critic on 2*10^5 transitions; these
-# demos hold 310): the 10-demo BC rate was chosen with this pretraining (docs/evidence.md
-# "Scripted Lift demonstrations").
+# demos hold 310): the 10-demo BC rate was chosen with this pretraining (docs/history.md
+# "1.1 The DP ignored its condition").
 # The kept results were made before optim.policy_step=any became the default (the DP then
 # trained on the first step of each slice): pinned so that the grid finishes as it began.
 modip: [preset=quick, recipe=competent, optim.policy_step=first]

@@ -1,7 +1,7 @@
 # python benchmarks/compare.py grid=benchmarks/grids/lift-scripted5.yaml  [mode=report]
 # The Lift grid again, with the DP trained on every step of the demos (optim.policy_step=any, the
-# default since 2026-12-23): on the 10 demos of lift-scripted.yaml its BC reads 0.78 over 50
-# episodes, above the issue's 20-60 % band, so this grid is on 5 (README "Every step of an
+# default): on the 10 demos of lift-scripted.yaml its BC reads 0.78 over 50 episodes, above the
+# 20-60 % band this comparison targets, so this grid is on 5 (docs/design.md "Every step of an
 # episode trains the DP"). Seeds and evaluation: GridConfig's defaults (benchmarks/compare.py).
 task: lift
 dataset: datasets/lift_scripted5.hdf5

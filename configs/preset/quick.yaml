@@ -1,7 +1,7 @@
 # @package _global_
 # The default: about 20 minutes on 2 CPU cores. Smaller world model and planner budget, short
 # pretraining and 10k online steps (5k updates): enough to see the DP improve over its BC start
-# on hopper (measured in the README).
+# on hopper (docs/history.md, "5. The quick preset on random data").
 preset: quick
 model:
   latent_dim: 50

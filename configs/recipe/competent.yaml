@@ -1,12 +1,12 @@
 # @package _global_
 # Fine-tuning a DP cloned from competent data (D4RL medium/expert, proficient demos); measured on
-# hopper-medium in the README ("The comparison grid"). Two changes to the preset's settings:
+# hopper-medium (docs/design.md, "Recipes"). Two changes to the preset's settings:
 recipe: competent
 planner:
   # Every candidate comes from the DP. A world model and critic trained on one policy's data
   # score actions it never took above its own: with the preset's 112 Gaussian candidates of
   # 128 the planner falls within 25 steps (remade hopper-medium: return 1.7 against 1,193.3
-  # for the DP alone; docs/evidence.md "Why every candidate comes from the DP").
+  # for the DP alone; docs/history.md "2.2 Why every candidate comes from the DP").
   # With no Gaussian candidates left, iterations after the first rescore the same draws and
   # change nothing: the plan is the weighted mean (or one, per planner.readout) of the K best.
   num_prior_samples: ${planner.num_samples}

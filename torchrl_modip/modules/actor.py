@@ -45,8 +45,9 @@ class PolicyCondition(nn.Module):
     ``"latent"``: ``z``, the paper's ``ε_φ(a^k, k, h(s))`` (Eq. (4)).
     ``"latent+observation"``: ``[z, s]``, a departure from the paper. On hopper-medium data a
     DP cloned on the world model's latent alone never learned to hop (its score fell as BC
-    training went on), while one cloned on ``[z, s]`` matched the data (README, "The comparison
-    grid"). The latent is trained for the model's losses, not to keep what imitation needs.
+    training went on), while one cloned on ``[z, s]`` matched the data (docs/design.md, "What
+    the policy is conditioned on"). The latent is trained for the model's losses, not to keep
+    what imitation needs.
     The observation exists only at real states: with it, the policy cannot be sampled at
     imagined latents (``observation=None`` raises).
     """

@@ -58,7 +58,7 @@ class DiffusionChunkPolicy(nn.Module):
     has no mode, and any fixed noise is a different deterministic policy. On hopper-medium the
     same DP scored 278.5 with one fixed noise draw where fresh samples scored 1,159.7, and the
     noise-free chain from zero scored below sampling too (the 3k-update BC: 771.0 against
-    1,209.4; docs/evidence.md "How the DP alone is read out"). The evaluation seeds torch per
+    1,209.4; docs/design.md "How the DP alone is read out"). The evaluation seeds torch per
     episode, so its results repeat. ``deterministic_draws = n > 1`` reads out the mean of ``n``
     draws instead, a Monte-Carlo ``E[chunk | cond]``: the analogue of a Gaussian policy's
     ``tanh(μ)`` (``python -m torchrl_modip.evaluate ... draws=n``); the mean of a multimodal DP

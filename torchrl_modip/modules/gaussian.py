@@ -29,7 +29,7 @@ class GaussianChunkPolicy(nn.Module):
     by ``stop_grad(σ^{2β})``. With β = 0 (the plain NLL) a target that the mean misses is
     "explained" by raising σ there instead of moving μ: on the scripted Lift demos, whose
     gripper actions are exactly ±1, the cloned gripper never closed (σ at its maximum on the
-    closing states, 0/10 successes; docs/evidence.md "The MLP prior's BC"). β = 0.5 is the
+    closing states, 0/10 successes; docs/design.md "The MLP prior's loss: β-NLL"). β = 0.5 is the
     paper's recommendation; β = 1 gives the mean the squared-error gradient.
     """
 

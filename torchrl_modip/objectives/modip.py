@@ -64,7 +64,8 @@ def value_advantage_loss(
     The defaults are the reading that learns the optimal value: on a one-state bandit (reward
     = action in [-1, 1], gamma = 0.5, V* = 2, behaviour value 0) they bring V within a few percent
     of V*, while the literal reading (``"reduced"``, ``"q"``) stays far below it
-    (``test_value_advantage_reading_learns_optimal_value``; numbers in the README).
+    (``test_value_advantage_reading_learns_optimal_value``; numbers in docs/design.md, "Which
+    reading of ρ").
     """
     _check_reading(rho, rho_means, indicator_vs)
     reduction = 1.0 - rho if rho_means == "kept" else rho

@@ -141,8 +141,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             (App. A). ``"best"``: the final iteration's highest-scoring candidate (Sec. 3: "the
             first action ... of the best sequence"). ``"sample"``: one elite drawn with its
             weight (TD-MPC2's code). The two last execute a candidate itself, which a
-            multimodal prior's mean is not (docs/evidence.md, "Why the planner ends below its
-            DP on Lift").
+            multimodal prior's mean is not (docs/design.md, "Which plan the planner executes").
         policy_only: act with the first action of one prior chunk, without planning.
         exploration_std: std of Gaussian noise added to the executed action (data collection).
         observation_key, action_key, mean_key: TensorDict keys read and written (an input

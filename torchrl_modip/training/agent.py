@@ -46,7 +46,8 @@ class MODIPAgent(nn.Module):
 
     With ``policy.ema_decay > 0`` the DP that acts (the planner's prior and the policy alone)
     is :attr:`acting_actor`, an EMA of the trained actor reset to it when BC is frozen, as
-    Diffusion Policy acts with its EMA (measured on hopper-medium: README, issue 10).
+    Diffusion Policy acts with its EMA (measured on hopper-medium: docs/history.md, "3.3 An
+    EMA of the DP").
     """
 
     def __init__(self, cfg: TrainConfig, obs_dim: int, action_dim: int):

@@ -135,7 +135,7 @@ class PolicyConfig:
     emb_dim: int = _default(DiffusionChunkPolicy, "emb_dim")  # [D] diffusion step embedding
     mlp_dim: int = _default(GaussianChunkPolicy, "mlp_dim")  # [ours] TD-MPC2's MLP width
     nll_beta: float = _default(GaussianChunkPolicy, "nll_beta")  # [ours] its BC loss's β-NLL
-    ema_decay: float = 0.0  # [ours] 0: act with the trained DP; else its EMA (from BC, issue 10)
+    ema_decay: float = 0.0  # [ours] 0: the trained DP acts; else its EMA (docs/design.md)
 
 
 @dataclass(frozen=True)
@@ -213,7 +213,7 @@ class OptimConfig:
     grad_clip: float = 10.0  # [D]
     sampler: Literal["episode", "transition"] = "episode"  # [TD-MPC2]
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    policy_step: Literal["first", "any"] = "any"  # [ours] first: before 2026-12-23
+    policy_step: Literal["first", "any"] = "any"  # [ours] first: a slice's first step only
     max_nonfinite: int = 10  # [ours] consecutive non-finite (skipped) updates before a stop
 
 
@@ -267,7 +267,7 @@ class OnlineConfig:
     """
 
     total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
-    frames_per_batch: int = 10  # [ours] env steps per collector batch, then its updates (README)
+    frames_per_batch: int = 10  # [ours] env steps per batch, then its updates
     num_envs: int = 1  # [ours]
     collector: Literal["sync", "async", "ray"] = "sync"
     ray_address: str | None = None
