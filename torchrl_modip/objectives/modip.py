@@ -64,7 +64,8 @@ def value_advantage_loss(
     The defaults are the reading that learns the optimal value: on a one-state bandit (reward
     = action in [-1, 1], gamma = 0.5, V* = 2, behaviour value 0) they bring V within a few percent
     of V*, while the literal reading (``"reduced"``, ``"q"``) stays far below it
-    (``test_value_advantage_reading_learns_optimal_value``; numbers in the README).
+    (``test_value_advantage_reading_learns_optimal_value``; numbers in docs/design.md, "Which
+    reading of ρ").
     """
     _check_reading(rho, rho_means, indicator_vs)
     reduction = 1.0 - rho if rho_means == "kept" else rho
@@ -153,6 +154,32 @@ class MODIPLoss(LossModule):
     Target parameters: ``target_world_model_params`` (only its encoder is read) and
     ``target_critic_params`` (its V heads; its Q net too when ``policy_coupled``), updated by
     ``torchrl.objectives.SoftUpdate(loss, tau=...)``. Gradient clipping is left to the trainer.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import SoftUpdate
+        >>> from torchrl_modip.modules import Critic, LatentWorldModel
+        >>> from torchrl_modip.objectives import MODIPLoss
+        >>> world_model = LatentWorldModel(11, 3, mlp_dim=64)
+        >>> loss = MODIPLoss(world_model, Critic(50, 3, mlp_dim=64))
+        >>> target_update = SoftUpdate(loss, tau=0.01)
+        >>> B, T = 4, 3  # 4 slices of 3 consecutive steps
+        >>> nxt = TensorDict(
+        ...     observation=torch.randn(B, T, 11),
+        ...     reward=torch.randn(B, T, 1),
+        ...     terminated=torch.zeros(B, T, 1, dtype=torch.bool),
+        ...     batch_size=[B, T],
+        ... )
+        >>> slices = TensorDict(
+        ...     observation=torch.randn(B, T, 11), action=torch.zeros(B, T, 3), next=nxt,
+        ...     batch_size=[B, T],
+        ... )
+        >>> out = loss(slices)
+        >>> sorted(key for key in out.keys() if key.startswith("loss_"))
+        ['loss_consistency', 'loss_q', 'loss_reward', 'loss_value']
+        >>> loss.total(out).backward()  # Eq. (3)
+        >>> target_update.step()
     """
 
     @dataclass

@@ -166,8 +166,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             (App. A). ``"best"``: the final iteration's highest-scoring candidate (Sec. 3: "the
             first action ... of the best sequence"). ``"sample"``: one elite drawn with its
             weight (TD-MPC2's code). The two last execute a candidate itself, which a
-            multimodal prior's mean is not (docs/evidence.md, "Why the planner ends below its
-            DP on Lift").
+            multimodal prior's mean is not (docs/design.md, "Which plan the planner executes").
         policy_only: act with the first action of one prior chunk, without planning.
         exploration_std: std of Gaussian noise added to the executed action (data collection).
         observation_key, action_key, mean_key: TensorDict keys read and written (an input
@@ -192,6 +191,25 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             warm-start plan without a prior) instead.
         prior_fallback_count: number of (env, call) pairs that acted with the prior's first
             draw by ``prior_fallback``; ``plan_count``: (env, call) pairs planned.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_modip.modules import Critic, LatentWorldModel, make_diffusion_actor
+        >>> from torchrl_modip.planners import DPGuidedMPPIPlanner
+        >>> world_model, critic = LatentWorldModel(11, 3, mlp_dim=64), Critic(50, 3, mlp_dim=64)
+        >>> prior = make_diffusion_actor(50, 3, chunk=4, hidden=64, in_key="latent")
+        >>> planner = DPGuidedMPPIPlanner(
+        ...     world_model, critic, Bounded(-1.0, 1.0, shape=(3,)), prior=prior,
+        ...     num_samples=32, num_prior_samples=8, num_elites=4, iterations=2,
+        ... )
+        >>> td = planner(TensorDict(observation=torch.randn(2, 11), batch_size=[2]))
+        >>> td["action"].shape, td["planner_mean"].shape  # first action; the warm start
+        (torch.Size([2, 3]), torch.Size([2, 4, 3]))
+
+        As a collector's policy, ``env.append_transform(planner.make_primer())`` carries the
+        per-env warm start across steps (``examples/custom_loop.py``).
     """
 
     def __init__(
