@@ -17,7 +17,8 @@ read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_epis
 (default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
 those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir``,
 ``results_dir``, ``dataset_fingerprint``, ``mode`` (``run``, ``report`` or ``reread``),
-``reread_episodes`` and ``reread_seed``.
+``reread_episodes``, ``reread_seed`` and ``reread_num_envs`` (``torchrl_modip.evaluate``'s
+``num_envs``; default: the run's).
 
 A grid longer than one machine's life: with ``results_dir`` each finished run's results are
 copied there (a few kB, to commit), stamped with the fingerprint of the data it was made on
@@ -165,6 +166,7 @@ class GridConfig:
     # mode=reread: episodes per final checkpoint and mode, on reset seeds no run evaluates
     reread_episodes: int = 50
     reread_seed: int = 50_000
+    reread_num_envs: int | None = None
 
     def check(self) -> None:
         unknown = [m for m in self.methods if m not in METHODS]
@@ -430,7 +432,11 @@ def reread_grid(cfg: GridConfig) -> list[str]:
                 name = f"{method}-s{seed} {mode}"
                 print(f"compare: re-reading {name} over {cfg.reread_episodes} episodes", flush=True)
                 summary = evaluate(
-                    str(checkpoint), episodes=cfg.reread_episodes, mode=mode, seed=cfg.reread_seed
+                    str(checkpoint),
+                    episodes=cfg.reread_episodes,
+                    mode=mode,
+                    seed=cfg.reread_seed,
+                    num_envs=cfg.reread_num_envs,
                 )
                 kept = {**summary, "reread": cfg.reread_settings}
                 kept["dataset_fingerprint"] = fingerprint

@@ -67,7 +67,7 @@ from torchrl_modip.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from torchrl_modip.training.evaluation import EvalResult, evaluate
+from torchrl_modip.training.evaluation import EvalEnvs, EvalResult, evaluate
 
 USAGE = (
     "usage: python -m torchrl_modip.behaviour task=<dense task> run_dir=<dir> "
@@ -251,7 +251,7 @@ def train_behaviour(
             done[-1] = True
         buffer.extend(replay)
     env = make_env(task, seed=seed + counters.env_steps)
-    eval_env = make_env(task)
+    eval_env = EvalEnvs(lambda: make_env(task))  # batched evaluation
     if state is not None:
         set_rng_state(state["rng"])
     remaining_warmup = warmup - counters.env_steps
@@ -275,7 +275,7 @@ def train_behaviour(
         nonlocal start, last_row
         result = evaluate(
             agent.actor,
-            eval_env,
+            eval_env.get(eval_episodes),
             eval_episodes,
             sparse=False,
             max_steps=info.max_episode_steps,

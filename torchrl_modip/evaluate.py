@@ -1,21 +1,25 @@
 """Evaluate a saved MODIP agent.
 
     python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] [mode=planner|policy|bc]
-        [seed=0] [device=cpu] [max_steps=<task's>] [ema=true] [draws=1]
+        [seed=0] [device=cpu] [max_steps=<task's>] [ema=true] [draws=1] [num_envs=<run's>]
         [planner.<setting>=<value> ...]
 
 ``mode=planner`` (default) acts with the DP-guided planner, ``policy`` with the fine-tuned
-diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all repeatable (torch is
-seeded per episode; the DP acts with a sample, it has no mode), on the checkpoint's task (its
-env settings from the saved config). With ``policy.ema_decay > 0`` the DP acts (alone and as
-the planner's prior) with its EMA, as in the run; ``ema=false`` acts with its trained weights
-instead. ``draws=n`` (modes ``policy`` and ``bc``, a diffusion policy) executes the mean of ``n``
-sampled chunks at each step instead of one sample: the DP's counterpart of a Gaussian policy's
-deterministic ``tanh(μ)``, for comparing the two priors on one footing.
+diffusion policy alone, ``bc`` with the frozen behaviour-cloned policy; all repeatable (the same
+arguments give the same numbers; the DP acts with a sample, it has no mode), on the checkpoint's
+task (its env settings from the saved config). ``num_envs=N`` runs N episodes at a time, one
+policy call per step on their stack (default: the run's ``eval.num_envs``, all episodes at once
+up to ``training.evaluation.MAX_EVAL_ENVS``); ``num_envs=1`` runs them one after another with
+torch seeded per episode, as every evaluation did before batched evaluation. With
+``policy.ema_decay > 0`` the DP acts (alone and as the planner's prior) with its EMA, as in the
+run; ``ema=false`` acts with its trained weights instead. ``draws=n`` (modes ``policy`` and
+``bc``, a diffusion policy) executes the mean of ``n`` sampled chunks at each step instead of
+one sample: the DP's counterpart of a Gaussian policy's deterministic ``tanh(μ)``, for comparing
+the two priors on one footing.
 ``planner.<setting>=<value>`` replaces one of the saved planner settings (``PlannerConfig``),
 e.g. ``planner.num_prior_samples=128 planner.terminal=none`` to see how the planner ranks its
 prior's candidates alone. Prints one JSON line: the mean return (dense tasks) or success rate
-(sparse tasks), the per-episode values and the planner settings replaced.
+(sparse tasks), the per-episode values, the number of envs and the planner settings replaced.
 """
 
 from __future__ import annotations
@@ -27,10 +31,12 @@ from torchrl_modip.cli import boolean, parse_with_planner, positive_int, run_mai
 from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import evaluate, load_agent, make_task_env
+from torchrl_modip.training.evaluation import EvalEnvs
 
 USAGE = (
     "usage: python -m torchrl_modip.evaluate checkpoint=<path> [episodes=N] "
-    "[mode=planner|policy|bc] [seed=0] [device=cpu] [max_steps=N] [ema=true|false] [draws=1]"
+    "[mode=planner|policy|bc] [seed=0] [device=cpu] [max_steps=N] [ema=true|false] [draws=1] "
+    "[num_envs=N]"
 )
 _MODES = ("planner", "policy", "bc")
 
@@ -50,6 +56,7 @@ _ARGS: dict[str, Callable[[str], object]] = {
     "max_steps": positive_int,
     "ema": boolean,
     "draws": positive_int,
+    "num_envs": positive_int,
 }
 
 
@@ -68,6 +75,7 @@ def run(
     max_steps: int | None = None,
     ema: bool = True,
     draws: int = 1,
+    num_envs: int | None = None,
     planner: Mapping[str, object] | None = None,
 ) -> dict:
     """Evaluate the agent of ``checkpoint``, with the saved planner settings that ``planner``
@@ -88,11 +96,15 @@ def run(
             )
         chunk_policy.deterministic_draws = draws
     primer = agent.planner(cfg.planner).make_primer()
-    env = make_task_env(cfg.task, seed=seed, device="cpu", primer=primer)
+    envs = EvalEnvs(
+        lambda: make_task_env(cfg.task, seed=seed, device="cpu", primer=primer),
+        num_envs or cfg.eval.num_envs,
+    )
+    episodes = episodes or cfg.eval.episodes or cfg.task.eval_episodes
     result = evaluate(
         policy,
-        env,
-        episodes or cfg.eval.episodes or cfg.task.eval_episodes,
+        envs.get(episodes),
+        episodes,
         sparse=cfg.task.sparse,
         max_steps=max_steps or cfg.task.max_episode_steps,
         seed=seed,
@@ -100,6 +112,8 @@ def run(
         desc=f"eval {mode}",
     )
     summary = {"checkpoint": str(checkpoint), "task": cfg.task.name, "mode": mode}
+    summary["num_envs"] = len(envs.envs)
+    envs.close()
     if draws > 1:
         summary["draws"] = draws
     if agent.ema_decay > 0:

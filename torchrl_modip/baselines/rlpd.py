@@ -92,7 +92,7 @@ from torchrl_modip.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_modip.training.config import TaskConfig
-from torchrl_modip.training.evaluation import evaluate
+from torchrl_modip.training.evaluation import EvalEnvs, evaluate
 from torchrl_modip.training.outputs import write_results
 from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 
@@ -383,6 +383,7 @@ def train_rlpd(
             raise ValueError(f"{last} is a run of task {state['task']['name']}, not {task.name}")
         task, seed = TaskConfig.from_dict(state["task"]), state["seed"]
     eval_env = make_task_env(task, seed=seed + EVAL_SEED_OFFSET)
+    eval_envs = EvalEnvs(lambda: make_task_env(task), first=eval_env)  # batched evaluation
     offline_data = load_task_dataset(task)
     check_dataset_matches_env(offline_data, eval_env, name=task.dataset)
     if state is not None:
@@ -448,7 +449,7 @@ def train_rlpd(
         eval_start = time.perf_counter()
         result = evaluate(
             agent.actor,
-            eval_env,
+            eval_envs.get(task.eval_episodes),
             task.eval_episodes,
             sparse=task.sparse,
             max_steps=task.max_episode_steps,
@@ -507,7 +508,7 @@ def train_rlpd(
     finally:
         bar.close()
         collector.shutdown()
-        eval_env.close()
+        eval_envs.close()
     return results
 
 

@@ -290,6 +290,9 @@ class EvalConfig:
     every: int = 50_000  # [ours] env steps between evaluations
     episodes: int | None = None
     modes: tuple[str, ...] = ("policy", "planner")
+    # envs whose episodes run together, one policy call per step on their stack; None: all of
+    # an evaluation's episodes (up to evaluation.MAX_EVAL_ENVS); 1: one after another
+    num_envs: int | None = None  # [ours]
 
 
 # Settings added with a new default, and the value a run saved before them had: the DP read the
@@ -527,6 +530,7 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("online.online_capacity", lambda v: v > 0, _POSITIVE),
     ("eval.every", lambda v: v > 0, _POSITIVE),
     ("eval.episodes", lambda v: v is None or v > 0, _POSITIVE),
+    ("eval.num_envs", lambda v: v is None or v > 0, _POSITIVE),
     ("eval.modes", lambda v: set(v) <= {"policy", "planner"}, "may only hold policy, planner"),
     ("offline.log_every", lambda v: v > 0, _POSITIVE),
     ("offline.checkpoint_every", lambda v: v > 0, _POSITIVE),

@@ -73,7 +73,7 @@ from torchrl_modip.training.checkpoint import (
 )
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig, key_within
-from torchrl_modip.training.evaluation import EvalResult, evaluate
+from torchrl_modip.training.evaluation import EvalEnvs, EvalResult, evaluate
 from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
 from torchrl_modip.training.factories import Factories
 from torchrl_modip.training.outputs import (
@@ -220,6 +220,11 @@ class MODIPTrainer:
         self.reg_schedule = LinearSchedule(s.lambda0, s.lambda_final, s.lambda_steps)
         self.eval_planner = self.agent.planner(cfg.planner, exploration_std=0.0)
         self.eval_env.append_transform(self.eval_planner.make_primer())
+        self.eval_envs = EvalEnvs(
+            lambda: factories.make_eval_env(cfg).append_transform(self.eval_planner.make_primer()),
+            cfg.eval.num_envs,
+            first=self.eval_env,
+        )
 
         self.state = TrainState(stage="model" if cfg.offline.pretrain else "bc")
         if ckpt is not None:
@@ -588,7 +593,7 @@ class MODIPTrainer:
             with self.timer("eval_s"):
                 return evaluate(
                     policy,
-                    self.eval_env,
+                    self.eval_envs.get(episodes),
                     episodes,
                     sparse=cfg.task.sparse,
                     max_steps=cfg.task.max_episode_steps,
