@@ -7,8 +7,9 @@ untrained (the cost of a policy call does not depend on the weights; episode len
 ``--max-steps`` bounds them: an untrained hopper falls within tens of steps, an untrained Lift
 arm never lifts and runs to the cap). Both variants run in the same process, interleaved round
 by round so that they share the machine's load; the table gives the median over rounds of each
-mode's wall time, the seconds spent in policy calls (the rest is the envs' steps and resets and
-the loop's own work) and batched / sequential.
+mode's wall time and the process's CPU time (what it computed, robust to waiting for a core on
+a shared machine), of which the policy calls' (the rest is the envs' steps and resets and the
+loop's own work), and batched / sequential of both.
 
     python benchmarks/evaluation.py [--tasks hopper,lift] [--episodes 10] [--max-steps 100]
         [--rounds 3] [--threads 1]
@@ -17,6 +18,7 @@ the loop's own work) and batched / sequential.
 from __future__ import annotations
 
 import argparse
+import itertools
 import statistics
 import time
 from collections.abc import Callable
@@ -30,18 +32,19 @@ from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.evaluation import EvalEnvs, evaluate
 
 MODES = ("policy", "planner")
+VARIANTS = ("sequential", "batched")
 
 
 class _Timed:
-    """A policy that adds the wall time of its calls to ``seconds``."""
+    """A policy that adds the CPU time of its calls to ``seconds``."""
 
     def __init__(self, policy: Callable):
         self.policy, self.seconds = policy, 0.0
 
     def __call__(self, tensordict):
-        start = time.perf_counter()
+        start = time.process_time()
         out = self.policy(tensordict)
-        self.seconds += time.perf_counter() - start
+        self.seconds += time.process_time() - start
         return out
 
 
@@ -59,18 +62,21 @@ def _setup(task: str) -> tuple[TrainConfig, dict[str, Callable], EvalEnvs]:
 
 
 def measure(task: str, episodes: int, max_steps: int, rounds: int) -> dict:
-    """Per (variant, mode): wall seconds and policy seconds of each round."""
+    """Per (variant, mode): (wall, CPU, policy CPU) seconds of each round."""
     cfg, policies, envs = _setup(task)
-    variants = {"sequential": envs.get(episodes)[:1], "batched": envs.get(episodes)}
+    variants = dict(zip(VARIANTS, (envs.get(episodes)[:1], envs.get(episodes))))
     times = {(v, m): [] for v in variants for m in MODES}
     steps = min(max_steps, cfg.task.max_episode_steps)
+    for (_, env_list), mode in itertools.product(variants.items(), MODES):  # warm-up
+        evaluate(policies[mode], env_list, len(env_list), sparse=cfg.task.sparse, max_steps=2)
     for _ in range(rounds):
         for variant, env_list in variants.items():
             for mode in MODES:
                 policy = _Timed(policies[mode])
-                start = time.perf_counter()
+                start, cpu = time.perf_counter(), time.process_time()
                 evaluate(policy, env_list, episodes, sparse=cfg.task.sparse, max_steps=steps)
-                times[variant, mode].append((time.perf_counter() - start, policy.seconds))
+                wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+                times[variant, mode].append((wall, cpu, policy.seconds))
     envs.close()
     return times
 
@@ -89,29 +95,22 @@ def main() -> None:
         f"threads={args.threads} episodes={args.episodes} per mode, max_steps={args.max_steps}, "
         f"rounds={args.rounds} (medians), quick preset sizes, untrained"
     )
-    print("| task | mode | sequential s (policy s) | batched s (policy s) | batched / sequential |")
+    print(
+        "| task | mode | sequential: wall s, CPU s (policy) | batched: wall s, CPU s (policy) "
+        "| batched / sequential: wall, CPU |"
+    )
     print("|---|---|---|---|---|")
     for task in args.tasks.split(","):
         times = measure(task, args.episodes, args.max_steps, args.rounds)
-        total = {"sequential": 0.0, "batched": 0.0}
-        for mode in (*MODES, "step"):
-            cells = []
-            for variant in total:
-                if mode == "step":  # the evaluation step: both modes
-                    wall = total[variant]
-                    cells.append(f"{wall:.1f}")
-                    continue
-                wall = statistics.median(t for t, _ in times[variant, mode])
-                busy = statistics.median(p for _, p in times[variant, mode])
-                total[variant] += wall
-                cells.append(f"{wall:.1f} ({busy:.1f})")
-            ratio = (
-                total["batched"] / total["sequential"]
-                if mode == "step"
-                else statistics.median(t for t, _ in times["batched", mode])
-                / statistics.median(t for t, _ in times["sequential", mode])
-            )
-            print(f"| {task} | {mode} | {cells[0]} | {cells[1]} | {ratio:.2f}x |", flush=True)
+        med = {key: [statistics.median(c) for c in zip(*rows)] for key, rows in times.items()}
+        med.update(
+            {(v, "both"): [sum(c) for c in zip(*(med[v, m] for m in MODES))] for v in VARIANTS}
+        )
+        for mode in (*MODES, "both"):
+            cells = " | ".join("{:.1f}, {:.1f} ({:.1f})".format(*med[v, mode]) for v in VARIANTS)
+            (wall, cpu, _), (wall_b, cpu_b, _) = (med[v, mode] for v in VARIANTS)
+            name = "both: one evaluation step" if mode == "both" else mode
+            print(f"| {task} | {name} | {cells} | {wall_b / wall:.2f}x, {cpu_b / cpu:.2f}x |")
 
 
 if __name__ == "__main__":
