@@ -150,7 +150,7 @@ def evaluate(
     """
     envs = [env] if isinstance(env, EnvBase) else list(env)[:episodes]
     if not envs:
-        raise ValueError("evaluate needs at least one env")
+        raise ValueError("evaluate got an empty list of envs: pass an env or EvalEnvs.get(...)")
     bar = tqdm(total=episodes, desc=desc, disable=not progress, leave=False)
     with torch.random.fork_rng(), set_interaction_type(InteractionType.DETERMINISTIC):
         run = _run_sequential if len(envs) == 1 else _run_batched
@@ -201,13 +201,15 @@ def _run_batched(policy, envs, episodes, max_steps, seed, bar):
         batch = torch.stack([ep.state.select(*keys) for ep in running] + idle)
         batch.update(policy(batch))
         still = []
-        for row, ep in enumerate(running):
-            state = ep.env.step(batch[row])
-            ep.rewards.append(state.get(("next", "reward")))
-            success = state.get(("next", "success"), None)
+        rows = batch.unbind(0)
+        for row, ep in zip(rows, running):
+            state = ep.env.step(row)
+            step = state.get("next")
+            ep.rewards.append(step.get("reward"))
+            success = step.get("success", None)
             if success is not None:
                 ep.successes.append(success)
-            done = any(state.get(("next", *_key(k))).any() for k in ep.env.done_keys)
+            done = any(step.get(key).any() for key in ep.env.done_keys)
             if not done and len(ep.rewards) < max_steps:
                 ep.state = ep.env.step_mdp(state)
                 still.append(ep)
@@ -224,10 +226,6 @@ def _run_batched(policy, envs, episodes, max_steps, seed, bar):
             if nxt is not None:
                 still.append(nxt)
             elif fixed_size:
-                idle.append(batch[row].select(*keys))
+                idle.append(row.select(*keys))
         running = still
     return returns, successes, lengths
-
-
-def _key(key) -> tuple:
-    return key if isinstance(key, tuple) else (key,)
