@@ -1,7 +1,7 @@
 """Does the planner act at least as well as the DP that guides it? Paired, at one checkpoint.
 
     python benchmarks/planner_vs_prior.py checkpoint=<path> [episodes=20] [seed=60000]
-        [variants=<name>,...] [out=<file.json>]
+        [variants=<name>,...] [num_envs=<all>] [out=<file.json>]
 
 Evaluates the DP alone and the planner under several selection settings (``VARIANTS``) on the
 same reset seeds ``seed + i`` (torch seeded the same way per episode), and prints, per variant,
@@ -9,6 +9,8 @@ its mean return (or success rate) and the paired difference to the DP alone with
 error over episodes. Used at online step 0 (a run's model stage and BC, ``online.total_steps=0``)
 to check that selection cannot fall below the prior before any fine-tuning, and at the end of a
 run to read the planner against its own fine-tuned DP. ``out`` keeps every per-episode number.
+Episodes run together (``num_envs``, default all: one policy call per step), so a result is
+repeatable per call, as ``training.evaluate`` says.
 Reset seeds from 60000 are the evaluation range no setting was chosen on (the selection runs
 used 20000 + i).
 """
@@ -24,6 +26,7 @@ import torch
 
 from torchrl_modip.cli import parse_with_planner, positive_int, run_main
 from torchrl_modip.training import evaluate, load_agent, make_task_env
+from torchrl_modip.training.evaluation import EvalEnvs
 
 # name -> planner settings replaced (the checkpoint's own settings otherwise)
 VARIANTS: dict[str, dict[str, object]] = {
@@ -46,7 +49,7 @@ VARIANTS: dict[str, dict[str, object]] = {
 
 USAGE = (
     "usage: python benchmarks/planner_vs_prior.py checkpoint=<path> [episodes=20] "
-    "[seed=60000] [variants=<name>,...] [out=<file.json>]"
+    "[seed=60000] [variants=<name>,...] [num_envs=<all>] [out=<file.json>]"
 )
 
 
@@ -64,6 +67,7 @@ _ARGS = {
     "seed": int,
     "variants": _variants,
     "out": str,
+    "num_envs": positive_int,
 }
 
 
@@ -74,11 +78,14 @@ def run(
     seed: int = 60_000,
     variants: list[str] | None = None,
     out: str | None = None,
+    num_envs: int | None = None,
     planner: dict | None = None,
 ) -> dict:
     agent, cfg = load_agent(checkpoint, "cpu")
     cfg = cfg.replace(**(planner or {}))
-    env = make_task_env(cfg.task, seed=seed, primer=agent.planner(cfg.planner).make_primer())
+    primer = agent.planner(cfg.planner).make_primer()
+    envs = EvalEnvs(lambda: make_task_env(cfg.task, seed=seed, primer=primer), num_envs)
+    env = envs.get(episodes)  # all episodes together, one policy call per step
     task = dict(sparse=cfg.task.sparse, max_steps=cfg.task.max_episode_steps, seed=seed)
     results, rows = {}, []
     start = time.perf_counter()
@@ -104,6 +111,7 @@ def run(
         "task": cfg.task.name,
         "episodes": episodes,
         "seed": seed,
+        "num_envs": len(env),
         "planner": planner or {},
         "wall_s": time.perf_counter() - start,
         "results": results,

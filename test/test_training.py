@@ -789,13 +789,16 @@ def test_every_planner_setting_reaches_the_planner_by_name():
         "readout": "sample",
         "policy_only": True,
         "exploration_std": 0.3,
+        "score_norm": True,
     }
-    assert set(changed) == set(defaults.planner_kwargs())
-    assert all(getattr(defaults, key) != value for key, value in changed.items())
-    settings = {f"planner.{k}": v for k, v in changed.items()}
-    cfg = TrainConfig().replace(**settings, **{"policy.condition": "latent"})  # terminal q
-    planner = MODIPAgent(cfg, obs_dim=11, action_dim=3).planner(cfg.planner)
-    assert {key: getattr(planner, key) for key in changed} == changed
+    heads = {"pessimism": 2.0, "prior_fallback": 1.0}  # read the V heads: terminal "value"
+    assert set(changed) | set(heads) == set(defaults.planner_kwargs())
+    for group, extra in ((changed, {"policy.condition": "latent"}), (heads, {})):  # terminal q
+        assert all(getattr(defaults, key) != value for key, value in group.items())
+        settings = {f"planner.{k}": v for k, v in group.items()}
+        cfg = TrainConfig().replace(**settings, **extra)
+        planner = MODIPAgent(cfg, obs_dim=11, action_dim=3).planner(cfg.planner)
+        assert {key: getattr(planner, key) for key in group} == group
 
 
 def test_async_collector_acts_with_the_learners_new_weights():
