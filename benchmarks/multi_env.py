@@ -22,7 +22,7 @@ from torchrl.envs import SerialEnv
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import TrainConfig
 from torchrl_modip.training.agent import MODIPAgent
-from torchrl_modip.training.trainer import _make_collect_env
+from torchrl_modip.training.setup import make_collect_env
 
 BUDGETS = {  # configs/preset/quick.yaml and config.yaml (paper)
     "quick": {
@@ -40,7 +40,7 @@ def measure(cfg: TrainConfig, n_envs: int, steps: int) -> tuple[float, float]:
     agent.freeze_bc()
     planner = agent.planner(cfg.planner)
     primer = planner.make_primer()
-    fns = [lambda i=i: _make_collect_env(cfg.task, i, primer) for i in range(n_envs)]
+    fns = [lambda i=i: make_collect_env(cfg.task, i, primer) for i in range(n_envs)]
     env = fns[0]() if n_envs == 1 else SerialEnv(n_envs, fns)
     cpu = [0.0]
 

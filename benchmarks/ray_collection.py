@@ -30,7 +30,7 @@ from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import TrainConfig
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.collection import OnlineCollector
-from torchrl_modip.training.trainer import _make_collect_env
+from torchrl_modip.training.setup import make_collect_env
 
 
 def measure(cfg: TrainConfig, kind: str, n_envs: int, steps: int, rounds: int) -> dict:
@@ -38,7 +38,7 @@ def measure(cfg: TrainConfig, kind: str, n_envs: int, steps: int, rounds: int) -
     agent.freeze_bc()
     planner = agent.planner(cfg.planner)
     primer = planner.make_primer()
-    env_fns = [partial(_make_collect_env, cfg.task, i, primer) for i in range(n_envs)]
+    env_fns = [partial(make_collect_env, cfg.task, i, primer) for i in range(n_envs)]
     start = time.perf_counter()
     collector = OnlineCollector(
         kind,

@@ -12,9 +12,10 @@ wall time is printed beside it). Matched sizes: latent 50, encoder 256, MLPs 512
 batch 256, horizon 4, SimNorm groups of 5 (MODIP's; TD-MPC2's default 8 does not divide 50).
 
 - MODIP: the real trainer of ``benchmarks/update.py`` at ``paper`` sizes (its builders are
-  reused): ``full`` is ``MODIPTrainer._online_update()`` (replay sample, world model + critic
-  step, DP distillation step with the frozen-BC regulariser's samples); ``no sample`` is the same
-  two steps on an already drawn batch, which is what TD-MPC2's ``_update`` times.
+  reused): ``full`` is ``MODIPTrainer._online_update()`` (replay sample, then
+  ``MODIPAgent.update``: world model + critic step, DP distillation step with the frozen-BC
+  regulariser's samples); ``no sample`` is the same two steps on an already drawn batch, which
+  is what TD-MPC2's ``_update`` times.
 - TD-MPC2: ``TDMPC2._update(obs, action, reward, terminated)`` on random tensors of the replay's
   shapes, its config built from its own ``config.yaml`` with the overrides below (what its
   ``parse_cfg`` computes, without Hydra), ``compile=False``. ``--episodic`` adds the variant
@@ -161,8 +162,9 @@ def main() -> None:
         batch = trainer.buffer.sample(trainer.state.updates)
 
         def no_sample():
-            trainer._model_update(batch)
-            trainer._policy_update(batch, trainer.distill_loss)
+            updater = trainer.agent.updater
+            updater.update_model(batch)
+            updater.policy_update(batch, updater.distill_loss)
 
         return {
             "MODIP full online update": trainer._online_update,

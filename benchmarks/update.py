@@ -1,8 +1,9 @@
 """Cost of one MODIP online update, and where it goes: today's path against the previous one.
 
-One online update (``MODIPTrainer._online_update``) is a world-model + critic step (Eq. (3):
-forward, backward, clipping, Adam, EMA) followed by a DP distillation step (Eq. (5): the
-denoising loss on the replay's chunks and on chunks sampled from the frozen BC policy). This
+One online update (``MODIPTrainer._online_update``: a replay sample, then ``MODIPAgent.update``)
+is a world-model + critic step (Eq. (3): forward, backward, clipping, Adam, EMA) followed by a
+DP distillation step (Eq. (5): the denoising loss on the replay's chunks and on chunks sampled
+from the frozen BC policy). This
 script builds a real trainer (hopper env, a random-policy dataset recorded here, the online part
 filled with the same data) at the ``quick`` or ``paper`` sizes and times, in interleaved rounds
 in one process:
@@ -34,7 +35,7 @@ from torchrl_modip.data import DatasetError, load_minari
 from torchrl_modip.nn import Mish
 from torchrl_modip.runtime import keep_freed_memory
 from torchrl_modip.training import MODIPTrainer, TrainConfig
-from torchrl_modip.training.trainer import REG_TARGET_KEY
+from torchrl_modip.training.update import REG_TARGET_KEY
 
 SIZES = {  # the presets' network and batch sizes (configs/preset/*.yaml, config.yaml)
     "quick": {"model": {"enc_dim": 128, "mlp_dim": 256}, "policy": {"emb_dim": 128}, "bs": 128},
@@ -70,11 +71,12 @@ def make_trainer(size: str, dataset, run_dir: str, variant: str) -> MODIPTrainer
     )
     trainer = MODIPTrainer(cfg, dataset=dataset, run_dir=run_dir)
     trainer.agent.freeze_bc()
-    trainer._build_distill_loss()
+    updater = trainer.agent.updater
+    updater.build_distill_loss(0)
     trainer._prepare_reg_targets()
     online = dataset[: 5 * s["bs"]].clone()  # online part: beta(t) of the run
     if variant == "stored":
-        online.set(REG_TARGET_KEY, trainer._reg_targets(online))
+        online.set(REG_TARGET_KEY, updater.reg_targets(online))
     trainer.buffer.extend(online)
     if variant == "before":
         for module in trainer.agent.modules():
@@ -82,8 +84,8 @@ def make_trainer(size: str, dataset, run_dir: str, variant: str) -> MODIPTrainer
                 if isinstance(child, Mish):
                     setattr(module, name, nn.Mish())
         lr = cfg.optim.lr
-        trainer.model_optim = torch.optim.Adam(trainer.model_params, lr=lr)
-        trainer.policy_optim = torch.optim.Adam(trainer.policy_params, lr=lr)
+        updater.model_optim = torch.optim.Adam(updater.model_params, lr=lr)
+        updater.policy_optim = torch.optim.Adam(updater.policy_params, lr=lr)
     return trainer
 
 
@@ -114,10 +116,10 @@ def main() -> None:
             bc_latent = tr.agent.bc_encoder(first["observation"])
             parts = {
                 "full": tr._online_update,
-                "model": lambda tr=tr, b=batch: tr._model_update(b),
-                "policy": lambda tr=tr, b=batch: tr._policy_update(b, tr.distill_loss),
-                "reg sample": lambda tr=tr, z=bc_latent: tr.distill_loss.reg_policy.sample_chunks(
-                    z, 1
+                "model": lambda up=tr.agent.updater, b=batch: up.update_model(b),
+                "policy": lambda up=tr.agent.updater, b=batch: up.policy_update(b, up.distill_loss),
+                "reg sample": lambda up=tr.agent.updater, z=bc_latent: (
+                    up.distill_loss.reg_policy.sample_chunks(z, 1)
                 ),
             }
             if name == "stored":

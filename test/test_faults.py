@@ -25,7 +25,7 @@ from torchrl_modip import evaluate as evaluate_cli
 from torchrl_modip.envs import make_env
 from torchrl_modip.training import ConfigError, MODIPTrainer, load_checkpoint
 from torchrl_modip.training import checkpoint as checkpoint_mod
-from torchrl_modip.training import trainer as trainer_mod
+from torchrl_modip.training import setup as setup_mod
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.trainer import RunStopped
 
@@ -178,12 +178,13 @@ def test_nonfinite_update_is_skipped(minari_root, tmp_path):  # noqa: F811
     trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path))
     batch = trainer.buffer.sample(0)
     batch.get(("next", "reward"))[0] = float("nan")
-    before = {k: v.clone() for k, v in trainer.model_loss.state_dict().items()}
-    metrics = trainer._model_update(batch)
+    updater = trainer.agent.updater
+    before = {k: v.clone() for k, v in updater.model_loss.state_dict().items()}
+    metrics = trainer.agent.update_model(batch)
     assert metrics["skipped_model"] == 1.0
-    after = trainer.model_loss.state_dict()
+    after = updater.model_loss.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)  # networks and EMA targets
-    assert not trainer.model_optim.state  # no Adam step taken
+    assert not updater.model_optim.state  # no Adam step taken
 
 
 def test_diverging_run_stops_keeping_last_checkpoint(minari_root, tmp_path, monkeypatch, capsys):  # noqa: F811
@@ -242,14 +243,14 @@ def crashing_hopper(at: int):
 
 
 def test_env_error_in_trainer_truncates_and_continues(minari_root, tmp_path, monkeypatch):  # noqa: F811
-    make = trainer_mod._make_collect_env
+    make = setup_mod.make_collect_env
 
     def crashing(*args):
         env = make(*args)
         env.append_transform(CrashAt(7))
         return env
 
-    monkeypatch.setattr(trainer_mod, "_make_collect_env", crashing)
+    monkeypatch.setattr(setup_mod, "make_collect_env", crashing)
     trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path))
     results = trainer.train()
     assert results["env_steps"] == 40 and trainer.state.env_errors >= 2

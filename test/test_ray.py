@@ -14,7 +14,7 @@ from test_training import TINY, compose_cfg
 
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.collection import OnlineCollector
-from torchrl_modip.training.trainer import _make_collect_env
+from torchrl_modip.training.setup import make_collect_env
 
 ray = pytest.importorskip("ray")
 pytestmark = [pytest.mark.slow, pytest.mark.ray, pytest.mark.integration]
@@ -32,7 +32,7 @@ def test_ray_collector_two_actors_get_every_weight_update():
     agent = MODIPAgent(cfg, obs_dim=11, action_dim=3)
     planner = agent.planner(cfg.planner)
     primer = planner.make_primer()
-    env_fns = [functools.partial(_make_collect_env, cfg.task, seed, primer) for seed in (0, 1)]
+    env_fns = [functools.partial(make_collect_env, cfg.task, seed, primer) for seed in (0, 1)]
     collector = OnlineCollector(
         "ray",
         env_fns,

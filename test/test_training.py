@@ -47,7 +47,7 @@ from torchrl_modip.training import config as config_mod
 from torchrl_modip.training.agent import MODIPAgent, load_agent
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import PlannerConfig, TaskConfig
-from torchrl_modip.training.trainer import _make_collect_env
+from torchrl_modip.training.setup import make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 def compose_cfg(*overrides: str) -> TrainConfig:
@@ -286,12 +286,13 @@ def test_a_factory_swaps_one_part(minari_root, tmp_path):
     trainer = MODIPTrainer(
         hopper_cfg(minari_root, tmp_path), factories=Factories(make_optimizers=sgd)
     )
-    assert (trainer.model_optim, trainer.policy_optim) == built[0]
-    assert trainer.model_params == built[0][0].param_groups[0]["params"]
+    updater = trainer.agent.updater
+    assert (updater.model_optim, updater.policy_optim) == built[0]
+    assert updater.model_params == built[0][0].param_groups[0]["params"]
     assert isinstance(trainer.buffer, OfflineOnlineBuffer) and trainer.eval_env.batch_size == ()
-    before = [p.detach().clone() for p in trainer.model_params]
-    trainer._model_update(trainer.buffer.sample(0))
-    moved = [not torch.equal(a, p) for a, p in zip(before, trainer.model_params, strict=True)]
+    before = [p.detach().clone() for p in updater.model_params]
+    trainer.agent.update_model(trainer.buffer.sample(0))
+    moved = [not torch.equal(a, p) for a, p in zip(before, updater.model_params, strict=True)]
     assert any(moved)
 
 
@@ -425,7 +426,6 @@ def test_fused_planner_sees_every_optimizer_step(minari_root, tmp_path):
     optimizer must bump the parameters' version counters; fused Adam does not)."""
     trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path))
     trainer.agent.freeze_bc()
-    trainer._build_distill_loss()
     wm = trainer.agent.world_model
     fused = FusedLatentRollout(wm, trainer.agent.critic)  # as planner.compile=true uses it
     z = wm.encode(torch.randn(8, trainer.agent.obs_dim)).detach()
@@ -493,7 +493,8 @@ def test_bc_continued_clones_offline_data_only(minari_root, tmp_path):
     trainer.train()
     assert "bc_action_chunk" not in trainer.buffer.step_keys  # no Eq. (5) targets drawn
     seen = []
-    policy_update, model_update = trainer._policy_update, trainer._model_update
+    updater = trainer.agent.updater
+    policy_update, model_update = updater.policy_update, updater.update_model
 
     def record_policy(batch, loss_module):
         seen.append(("policy", bool(batch.get("is_online").any()), loss_module))
@@ -503,11 +504,11 @@ def test_bc_continued_clones_offline_data_only(minari_root, tmp_path):
         seen.append(("model", bool(batch.get("is_online").any()), None))
         return model_update(batch)
 
-    trainer._policy_update, trainer._model_update = record_policy, record_model
+    updater.policy_update, updater.update_model = record_policy, record_model
     before = [p.detach().clone() for p in trainer.agent.actor.parameters()]
     metrics = trainer._online_update()
     assert [(part, online) for part, online, _ in seen] == [("model", True), ("policy", False)]
-    assert seen[1][2] is trainer.bc_loss and trainer.bc_loss.reg_policy is None
+    assert seen[1][2] is updater.bc_loss and updater.bc_loss.reg_policy is None
     assert "loss_diffusion_reg" not in metrics and "lambda" not in metrics
     after = list(trainer.agent.actor.parameters())
     assert any(not torch.equal(b, a) for b, a in zip(before, after))  # the DP still trains
@@ -530,7 +531,7 @@ def test_policy_trains_on_every_position_of_the_slices(minari_root, tmp_path, po
     for _ in range(5):
         batch = trainer.buffer.sample(0)
         seen.clear()
-        trainer._bc_update(batch)
+        trainer.agent.update_bc(batch)
         hit = (batch.get("observation") == seen[0][:, None]).all(-1)  # [B, H]
         assert (hit.sum(1) >= 1).all()
         positions |= set(hit.float().argmax(1).tolist())
@@ -616,7 +617,8 @@ def test_stored_regulariser_targets(minari_root, tmp_path):
         targets = part[:][key]
         assert targets.shape[-2:] == chunk and targets.abs().max() <= 1.0
         assert targets.std() > 0
-    trainer.distill_loss.reg_policy.sample_chunks = None  # an update that sampled would fail
+    reg_policy = trainer.agent.updater.distill_loss.reg_policy
+    reg_policy.sample_chunks = None  # an update that sampled would fail
     assert torch.isfinite(trainer._online_update()["loss_diffusion_reg"])
 
     longer = cfg.replace(resume=True, **{"online.total_steps": 60})
@@ -735,10 +737,10 @@ def test_fast_update_path_learns_the_same(minari_root, tmp_path):
                 for name, child in module.named_children():
                     if isinstance(child, Mish):
                         setattr(module, name, torch.nn.Mish())
-            trainer.model_optim = torch.optim.Adam(trainer.model_params, lr=3e-4)
-            trainer.policy_optim = torch.optim.Adam(trainer.policy_params, lr=3e-4)
+            updater = trainer.agent.updater
+            updater.model_optim = torch.optim.Adam(updater.model_params, lr=3e-4)
+            updater.policy_optim = torch.optim.Adam(updater.policy_params, lr=3e-4)
         trainer.agent.freeze_bc()
-        trainer._build_distill_loss()
         torch.manual_seed(1)
         run = [trainer._online_update() for _ in range(20)]
         losses.append({k: torch.stack([m[k] for m in run]) for k in run[0] if k.startswith("loss")})
@@ -808,7 +810,7 @@ def test_async_collector_acts_with_the_learners_new_weights():
     agent = MODIPAgent(cfg, obs_dim=11, action_dim=3)
     planner = agent.planner(cfg.planner)
     primer = planner.make_primer()
-    env_fns = [functools.partial(_make_collect_env, cfg.task, 0, primer)]
+    env_fns = [functools.partial(make_collect_env, cfg.task, 0, primer)]
     collector = OnlineCollector(
         "async",
         env_fns,

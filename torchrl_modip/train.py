@@ -57,7 +57,7 @@ from torchrl_modip.training import (
 from torchrl_modip.training.checkpoint import load_checkpoint_or_previous
 from torchrl_modip.training.config import key_within
 from torchrl_modip.training.outputs import CHECKPOINT, PREVIOUS_CHECKPOINT, resolve_run_dir
-from torchrl_modip.training.trainer import load_pretrained
+from torchrl_modip.training.setup import load_pretrained
 
 CONFIG_MODULE = "torchrl_modip.configs"
 # Keys a resumed run may change: how long it runs, how it is evaluated, logged and checkpointed,

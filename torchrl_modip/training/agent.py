@@ -94,6 +94,31 @@ class MODIPAgent(nn.Module):
         self.actor_ema = self._frozen_copy(self.actor) if p.ema_decay > 0 else None
         self.bc_actor: nn.Module | None = None
         self.bc_encoder: nn.Module | None = None
+        # Losses, optimizers and target updater (MODIPUpdate), attached by the trainer's set-up;
+        # none on an agent loaded to act. A plain attribute: not part of the agent's modules.
+        self.updater = None
+
+    # ------------------------------------------------------------------ updates
+    def update(self, batch, step: int) -> dict:
+        """One online update (model + critic step with EMA targets, then the DP's distillation
+        weighted by ``lambda(step)``); returns its metrics (tensors, read at log time)."""
+        return self._updater().update(batch, step)
+
+    def update_model(self, batch) -> dict:
+        """One offline world-model + critic step (Eq. (3)) with the EMA target update."""
+        return self._updater().update_model(batch)
+
+    def update_bc(self, batch) -> dict:
+        """One offline behaviour-cloning step of the chunk policy (Eq. (4))."""
+        return self._updater().update_bc(batch)
+
+    def _updater(self):
+        if self.updater is None:
+            raise RuntimeError(
+                "this agent has no losses or optimizers: build it with "
+                "training.setup.make_update (as MODIPTrainer does) to train it"
+            )
+        return self.updater
 
     @property
     def acting_actor(self) -> nn.Module:

@@ -19,6 +19,7 @@ copied or moved run writes into its own directory.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import time
@@ -176,6 +177,41 @@ def write_json(path: Path, data: dict) -> Path:
 def write_results(run_dir: Path, results: dict) -> Path:
     """``results.json``, written atomically like the checkpoints."""
     return write_json(run_dir / "results.json", results)
+
+
+def run_results(cfg: TrainConfig, state: Any, run_dir: Path) -> dict:
+    """The content of ``results.json`` from a run's counters (a ``TrainState``)."""
+    last = state.history[-1] if state.history else {}
+    return {
+        "task": cfg.task.name,
+        "dataset": cfg.task.dataset,
+        "seed": cfg.seed,
+        "preset": cfg.preset,
+        "recipe": cfg.recipe,
+        "ablation": cfg.ablation,
+        "metric": "success_rate" if cfg.task.sparse else "return",
+        "bc": state.bc_eval,
+        "modip": last.get("planner"),
+        "policy": last.get("policy"),
+        "env_steps": state.env_steps,
+        "updates": state.updates,
+        "wall_time_s": state.timings.get("total_s", 0.0),
+        "stage_times_s": dict(state.timings),
+        "history": [
+            {k: (v["metric"] if isinstance(v, dict) else v) for k, v in entry.items()}
+            for entry in state.history
+        ],
+        "run_dir": str(run_dir),
+    }
+
+
+def log_scalars(logger: Logger | None, prefix: str, metrics: dict[str, float], step: int) -> None:
+    """Log each finite value of ``metrics`` as ``<prefix>/<key>`` at ``step`` (no logger: none)."""
+    if logger is None:
+        return
+    for key, value in metrics.items():
+        if math.isfinite(value):
+            logger.log_scalar(f"{prefix}/{key}", value, step=step)
 
 
 def plot_learning_curve(run_dir: Path, history: list[dict], bc: dict | None, metric: str) -> Path:

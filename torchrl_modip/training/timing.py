@@ -62,6 +62,21 @@ class Timer:
         handles = [module.register_forward_pre_hook(pre), module.register_forward_hook(post)]
         return lambda: [handle.remove() for handle in handles]
 
+    def rates(self) -> dict[str, float]:
+        """The online loop's rates over :meth:`window` (which this clears): env steps and
+        updates per second, and the planner's milliseconds per env step (several envs share
+        a call)."""
+        window, metrics = self.window(), {}
+        for key, name in (("env_steps_per_s", "collection_s"), ("updates_per_s", "finetune_s")):
+            seconds, count = window.get(name, (0.0, 0))
+            if count:
+                metrics[f"time/{key}"] = count / max(seconds, 1e-9)
+        planning_s, _ = window.get("planning_s", (0.0, 0))
+        steps = window.get("collection_s", (0.0, 0))[1]
+        if planning_s and steps:
+            metrics["time/planning_ms_per_step"] = 1e3 * planning_s / steps
+        return metrics
+
     def window(self) -> dict[str, tuple[float, int]]:
         """``{name: (seconds, count)}`` since the previous call."""
         out = {name: (self._seconds[name], self._counts[name]) for name in self._seconds}

@@ -41,84 +41,54 @@ checkpoint intact; updates with a non-finite loss or gradient are skipped and co
 from __future__ import annotations
 
 import dataclasses
-import math
-import random
 import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
-import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torch.nn.utils import clip_grad_norm_
-from torchrl.envs import EnvBase, RewardSum, Transform
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
-from torchrl_modip.data import check_dataset_matches_env
-from torchrl_modip.modules import POLICY_COND_KEY
-from torchrl_modip.objectives import DiffusionBCLoss
-from torchrl_modip.runtime import RunStopped, StopSignals, resolve_precision
+from torchrl_modip.runtime import RunStopped
 from torchrl_modip.training.checkpoint import (
     CHECKPOINT_VERSION,
-    CheckpointError,
     keep_copy,
-    load_checkpoint,
-    load_checkpoint_or_previous,
     rng_state,
     save_checkpoint,
     set_rng_state,
 )
 from torchrl_modip.training.collection import OnlineCollector
-from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig, key_within
-from torchrl_modip.training.evaluation import EvalEnvs, EvalResult, evaluate
+from torchrl_modip.training.config import TrainConfig
+from torchrl_modip.training.evaluation import EvalResult, evaluate
 from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
 from torchrl_modip.training.factories import Factories
+from torchrl_modip.training.guards import RunGuard
 from torchrl_modip.training.outputs import (
     CHECKPOINT,
     PRETRAINED_CHECKPOINT,
     PREVIOUS_CHECKPOINT,
     check_writable,
+    log_scalars,
     make_logger,
     plot_learning_curve,
     resolve_run_dir,
+    run_results,
     write_config,
     write_results,
 )
-from torchrl_modip.training.schedules import LinearSchedule
-from torchrl_modip.training.tasks import load_task_dataset, make_task_env
+from torchrl_modip.training.setup import (
+    load_training_state,
+    make_collector,
+    make_parts,
+    open_checkpoint,
+    seed_everything,
+)
 from torchrl_modip.training.timing import Timer, due
+from torchrl_modip.training.update import REG_TARGET_KEY
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
-# What a run started from another run's model stage (init_from) may set differently: these act
-# only after that stage. Any other difference would contradict the networks it loads.
-AFTER_MODEL_STAGE = (
-    "offline.bc_steps",
-    "offline.log_every",
-    "offline.checkpoint_every",
-    "policy.ema_decay",
-    "policy.kind",  # the model stage never calls the actor: the MLP prior shares MODIP's
-    "optim.policy_step",  # the model stage never trains the actor either
-    "planner",
-    "schedule",
-    "online",
-    "eval",
-    "task.dataset_root",
-    "preset",
-    "recipe",
-    "ablation",
-    "logger",
-    "progress",
-    "runs_root",
-    "run_dir",
-    "resume",
-    "init_from",
-)
-# Eq. (5)'s a_reg stored with each step (online.reg_targets=stored); DiffusionBCLoss's reg_chunk
-REG_TARGET_KEY = DiffusionBCLoss.default_keys.reg_chunk
-_BC_COND_KEY = "bc_" + POLICY_COND_KEY  # the frozen BC policy's condition in an update
 
 
 @dataclass
@@ -137,20 +107,6 @@ class TrainState:
     timings: dict = field(default_factory=dict)  # wall seconds per stage
 
 
-def _optimized_params(optim: torch.optim.Optimizer) -> list[torch.nn.Parameter]:
-    """The parameters ``optim`` steps: those whose gradients an update clips (also for an
-    optimizer swapped in through :class:`Factories`)."""
-    return [p for group in optim.param_groups for p in group["params"]]
-
-
-def _make_collect_env(task: TaskConfig, seed: int, primer: Transform) -> EnvBase:
-    """Module-level env factory (picklable for multi-process collectors); ``RewardSum``
-    reports the return of each training episode."""
-    env = make_task_env(task, seed=seed, primer=primer)
-    env.append_transform(RewardSum())
-    return env
-
-
 class MODIPTrainer:
     """Runs (or resumes) one MODIP training run described by a :class:`TrainConfig`.
 
@@ -160,6 +116,9 @@ class MODIPTrainer:
         run_dir: where outputs go; default: :func:`~torchrl_modip.training.outputs.resolve_run_dir`.
         factories: the ``make_*`` functions the parts are built with; default: those of
             :mod:`~torchrl_modip.training.factories`; replace one to swap that part.
+
+    The update maths is the agent's (:meth:`MODIPAgent.update`, ``update_model``,
+    ``update_bc``); the trainer samples the batches, counts, evaluates, logs and checkpoints.
 
     ``cfg.resume=True`` continues the run directory's last checkpoint with ``cfg`` as given:
     pass the checkpoint's saved config (``load_checkpoint(path)["config"]``) with only the
@@ -176,56 +135,14 @@ class MODIPTrainer:
         run_dir: str | Path | None = None,
         factories: Factories | None = None,
     ):
+        self.cfg = cfg
         self.run_dir = Path(run_dir) if run_dir is not None else resolve_run_dir(cfg)
         check_writable(self.run_dir)  # before any work, not at the first checkpoint
-        ckpt = None
-        if cfg.resume:
-            ckpt, note = load_checkpoint_or_previous(
-                self.run_dir / CHECKPOINT, self.run_dir / PREVIOUS_CHECKPOINT
-            )
-            if note:
-                print(f"resume: {note}", file=sys.stderr)
-        elif cfg.init_from:
-            ckpt = load_pretrained(cfg)
-        self.cfg = cfg
+        ckpt = open_checkpoint(cfg, self.run_dir)
         self.device = torch.device(cfg.device)
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        random.seed(cfg.seed)
-
-        factories = factories or Factories()
-        self.eval_env = factories.make_eval_env(cfg)
-        offline = load_task_dataset(cfg.task) if dataset is None else dataset
-        check_dataset_matches_env(offline, self.eval_env, name=cfg.task.dataset)
-        obs_dim = self.eval_env.observation_spec["observation"].shape[-1]
-        action_dim = self.eval_env.action_spec.shape[-1]
-
-        self.agent = factories.make_agent(cfg, obs_dim, action_dim)
-        self.buffer = factories.make_offline_buffer(cfg, offline)
-        self.model_loss, self.target_updater = factories.make_model_loss(cfg, self.agent)
-        self.model_optim, self.policy_optim = factories.make_optimizers(
-            cfg, self.model_loss, self.agent.actor
-        )
-        self.model_params = _optimized_params(self.model_optim)  # what the updates clip
-        self.policy_params = _optimized_params(self.policy_optim)
-        self.amp_dtype, _, update_note = resolve_precision(cfg.optim.precision, False, self.device)
-        _, _, planner_note = resolve_precision(
-            cfg.planner.precision, cfg.planner.compile, self.device
-        )
-        if cfg.progress:
-            print(f"updates: {update_note.split(', ')[0]}; planner: {planner_note}")
-        self.bc_loss = self._policy_loss()  # Eq. (4), offline stage
-        self.distill_loss: DiffusionBCLoss | None = None  # Eq. (5), built once BC is frozen
-        s = cfg.schedule
-        self.reg_schedule = LinearSchedule(s.lambda0, s.lambda_final, s.lambda_steps)
-        self.eval_planner = self.agent.planner(cfg.planner, exploration_std=0.0)
-        self.eval_env.append_transform(self.eval_planner.make_primer())
-        self.eval_envs = EvalEnvs(
-            lambda: factories.make_eval_env(cfg).append_transform(self.eval_planner.make_primer()),
-            cfg.eval.num_envs,
-            first=self.eval_env,
-        )
-
+        seed_everything(cfg.seed)
+        parts = make_parts(cfg, factories or Factories(), dataset)
+        self.agent, self.buffer, self.eval_env, self.eval_envs, self.eval_planner = parts
         self.state = TrainState(stage="model" if cfg.offline.pretrain else "bc")
         if ckpt is not None:
             self._load(ckpt)
@@ -238,8 +155,7 @@ class MODIPTrainer:
             write_config(cfg, self.run_dir)
             self.logger = make_logger(cfg, self.run_dir)
         self.timer = Timer(self.state.timings)
-        self._stop = StopSignals()
-        self._nonfinite_streak = 0  # consecutive skipped updates (not checkpointed)
+        self._guard = RunGuard(self.run_dir / CHECKPOINT, cfg.optim.max_nonfinite)
 
     # ------------------------------------------------------------------ public
     def train(self) -> dict:
@@ -252,7 +168,7 @@ class MODIPTrainer:
             "online": self._online,
         }
         try:
-            with self._stop:
+            with self._guard:
                 while self.state.stage != "done":
                     stages[self.state.stage]()
                     self.timer.add("total_s", time.perf_counter() - start)
@@ -280,9 +196,7 @@ class MODIPTrainer:
             "obs_dim": self.agent.obs_dim,
             "action_dim": self.agent.action_dim,
             "agent": self.agent.agent_state(),
-            "model_loss": self.model_loss.state_dict(),  # online + EMA target networks
-            "model_optim": self.model_optim.state_dict(),
-            "policy_optim": self.policy_optim.state_dict(),
+            **self.agent.updater.state_dict(),  # model_loss (+ EMA targets), both optimizers
             "state": dataclasses.asdict(self.state),
             "buffer": self.buffer.state_dict(),  # online part; the offline part is reloaded
             "rng": rng_state(),
@@ -300,45 +214,25 @@ class MODIPTrainer:
 
     def _stop_if_signalled(self, *, saved: bool = False) -> None:
         """At a step boundary: after SIGTERM/SIGINT, checkpoint (unless just ``saved``) and stop."""
-        if self._stop.signum is None:
-            return
         where = f"stage {self.state.stage}, " + (
             f"env step {self.state.env_steps}"
             if self.state.stage == "online"
             else f"update {self.state.stage_step}"
         )
-        self._stop.check(where, self.run_dir / CHECKPOINT, None if saved else self.save)
+        self._guard.stop_if_signalled(where, None if saved else self.save)
 
     def _record(self, logs: dict[str, list], metrics: dict) -> None:
         """Keep an update's metrics for the next log line and count a skipped update."""
-        self._count_skipped(metrics)
+        self._guard.count_skipped(metrics, self.state)
         for key, value in metrics.items():
             logs[key].append(value)
 
-    def _count_skipped(self, metrics: dict) -> None:
-        """Count an update whose model or policy step was skipped as non-finite; stop after
-        ``optim.max_nonfinite`` in a row, without saving, so the last checkpoint is one from
-        before the divergence."""
-        if not (metrics.get("skipped_model", 0) or metrics.get("skipped_policy", 0)):
-            self._nonfinite_streak = 0
-            return
-        self.state.skipped_updates += 1
-        self._nonfinite_streak += 1
-        limit = self.cfg.optim.max_nonfinite
-        if self._nonfinite_streak >= limit:
-            raise RunStopped(
-                f"error: {limit} consecutive updates had a non-finite loss or gradient "
-                f"(optim.max_nonfinite={limit}), all skipped; stopped without saving, "
-                f"{self.run_dir / CHECKPOINT} is from before the divergence",
-                1,
-            )
-
     # ------------------------------------------------------------------ stages
     def _pretrain_model(self) -> None:
-        self._offline_loop("model", self.cfg.offline.model_steps, self._model_update)
+        self._offline_loop("model", self.cfg.offline.model_steps, self.agent.update_model)
 
     def _pretrain_bc(self) -> None:
-        self._offline_loop("bc", self.cfg.offline.bc_steps, self._bc_update)
+        self._offline_loop("bc", self.cfg.offline.bc_steps, self.agent.update_bc)
 
     def _offline_loop(self, stage: str, steps: int, update) -> None:
         state, cfg = self.state, self.cfg
@@ -359,7 +253,7 @@ class MODIPTrainer:
                 before, end = state.stage_step - 1, state.stage_step == steps
                 if end or due(before, state.stage_step, cfg.offline.log_every):
                     means = _mean(logs)
-                    self._log(f"pretrain_{stage}", means, state.stage_step)
+                    log_scalars(self.logger, f"pretrain_{stage}", means, state.stage_step)
                     bar.set_postfix(loss=f"{sum(means.values()):.3f}")
                     logs.clear()
                 if not end:
@@ -372,12 +266,12 @@ class MODIPTrainer:
         self.agent.freeze_bc()
         bc = self._evaluate("policy", bc=True)
         self.state.bc_eval = bc.summary()
-        self._log("eval", {"bc_metric": bc.metric, "bc_return": bc.return_mean}, 0)
+        log_scalars(self.logger, "eval", {"bc_metric": bc.metric, "bc_return": bc.return_mean}, 0)
         entry = {"env_steps": 0, "policy": self.state.bc_eval}
         if "planner" in self.cfg.eval.modes:
             planner = self._evaluate("planner")
             entry["planner"] = planner.summary()
-            self._log("eval", {"planner_metric": planner.metric}, 0)
+            log_scalars(self.logger, "eval", {"planner_metric": planner.metric}, 0)
         self.state.history.append(entry)
 
     def _online(self) -> None:
@@ -385,11 +279,10 @@ class MODIPTrainer:
         where their cadence falls inside the batch (TD-MPC2's online loop, with
         ``online.frames_per_batch`` env steps between update rounds)."""
         cfg, state = self.cfg, self.state
-        self._build_distill_loss()
         if state.env_steps >= cfg.online.total_steps:
             return
         self._prepare_reg_targets()
-        collector, planner = self._make_collector()
+        collector, planner = make_collector(cfg, self.agent, state.env_steps)
         untime_planner = self.timer.time_calls(planner, "planning_s")  # in-process (sync) only
         collector.sync(state.updates)
         batches = iter(collector)
@@ -417,7 +310,7 @@ class MODIPTrainer:
 
                 end = state.env_steps >= cfg.online.total_steps
                 if end or due(before, state.env_steps, cfg.online.log_every):
-                    self._log("train", self._train_metrics(logs), state.env_steps)
+                    log_scalars(self.logger, "train", self._train_metrics(logs), state.env_steps)
                     logs.clear()
                 if end or due(before, state.env_steps, cfg.eval.every):
                     self._eval_online()
@@ -430,33 +323,28 @@ class MODIPTrainer:
             collector.shutdown()
             untime_planner()
 
+    def _online_update(self) -> dict:
+        """Sample the ``beta(t)``-mixed batch of online update ``t`` and run the agent's update."""
+        t = self.state.updates
+        batch = self.buffer.sample(t).to(self.device)
+        metrics = self.agent.update(batch, t)
+        metrics["beta"] = self.buffer.beta(t)
+        self.state.updates += 1
+        return metrics
+
     def _prepare_reg_targets(self) -> None:
         """``online.reg_targets=stored``: Eq. (5)'s ``a_reg`` for every offline step, drawn once
         from the frozen BC policy (again after a resume: the offline part is rebuilt)."""
-        if self.cfg.online.policy_target == "offline":
-            return  # Eq. (4) has no regulariser
-        if self.cfg.online.reg_targets == "fresh":
-            if self.buffer.online_holds(REG_TARGET_KEY):
-                raise ConfigError(
-                    "online.reg_targets=fresh, but this run stored its online steps with their "
-                    "regulariser targets; resume it with online.reg_targets=stored"
-                )
-            return
-        if REG_TARGET_KEY not in self.buffer.step_keys:
+        if self.agent.updater.needs_offline_reg_targets(self.buffer):
             with self.timer("reg_targets_s"):
-                self.buffer.add_offline_entry(REG_TARGET_KEY, self._reg_targets)
-
-    def _reg_targets(self, steps: TensorDictBase) -> torch.Tensor:
-        with self._autocast():
-            chunks = self.agent.bc_targets(steps.get("observation").to(self.device))
-        return chunks.float().cpu()
+                self.buffer.add_offline_entry(REG_TARGET_KEY, self.agent.updater.reg_targets)
 
     def _store(self, batch: TensorDictBase, logs: dict[str, list]) -> None:
         """Add a collector batch to the online buffer and count its steps, episodes, errors."""
         batch = batch.cpu()
         if REG_TARGET_KEY in self.buffer.step_keys:
             with self.timer("reg_targets_s"):
-                batch.set(REG_TARGET_KEY, self._reg_targets(batch))
+                batch.set(REG_TARGET_KEY, self.agent.updater.reg_targets(batch))
         self.buffer.extend(batch)
         self.state.env_steps += batch.numel()
         self.state.env_errors += int(batch.get(("next", "env_error")).sum())
@@ -478,109 +366,7 @@ class MODIPTrainer:
         loop's rates from the timer's window."""
         metrics = _mean(logs)
         metrics.update(skipped_updates=self.state.skipped_updates, env_errors=self.state.env_errors)
-        window = self.timer.window()
-        for key, name in (("env_steps_per_s", "collection_s"), ("updates_per_s", "finetune_s")):
-            seconds, count = window.get(name, (0.0, 0))
-            if count:
-                metrics[f"time/{key}"] = count / max(seconds, 1e-9)
-        planning_s, _ = window.get("planning_s", (0.0, 0))
-        steps = window.get("collection_s", (0.0, 0))[1]
-        if planning_s and steps:  # the planner's time per env step (several envs share a call)
-            metrics["time/planning_ms_per_step"] = 1e3 * planning_s / steps
-        return metrics
-
-    # ------------------------------------------------------------------ updates
-    def _model_update(self, batch: TensorDictBase) -> dict[str, float]:
-        """One Eq. (3) step on ``[B, H]`` slices, gradient clipping, EMA target update.
-
-        Metrics stay tensors (no host synchronisation per update); they are read once per log
-        line."""
-        with self._autocast():
-            out = self.model_loss(batch)
-            loss = self.model_loss.total(out)
-        grad_norm, finite = self._step(loss, self.model_params, self.model_optim)
-        if finite:
-            self.target_updater.step()
-        metrics = {key: value.detach() for key, value in out.items()}
-        metrics["grad_norm_model"] = grad_norm
-        metrics["skipped_model"] = float(not finite)
-        return metrics
-
-    def _policy_update(self, batch: TensorDictBase, loss_module: DiffusionBCLoss) -> dict:
-        """One chunk-policy step on one step of each slice (``optim.policy_step``), conditioned
-        on ``h(s)`` (and ``s``, per ``policy.condition``); the frozen BC policy of the regulariser
-        reads its own frozen encoder's ``h_BC(s)``, or its targets come stored with the steps."""
-        if self.cfg.optim.policy_step == "first":
-            steps = batch[:, 0]
-        else:
-            rows = torch.arange(batch.shape[0], device=batch.device)
-            steps = batch[rows, torch.randint(batch.shape[1], rows.shape, device=batch.device)]
-        obs = steps.get("observation")
-        td = TensorDict({"action_chunk": steps.get("action_chunk")}, batch_size=steps.batch_size)
-        with torch.no_grad(), self._autocast():
-            latent = self.agent.world_model.encode(obs)
-            td.set(POLICY_COND_KEY, self.agent.condition(latent, obs))
-            if REG_TARGET_KEY in steps.keys():  # online.reg_targets=stored
-                td.set(REG_TARGET_KEY, steps.get(REG_TARGET_KEY))
-            elif loss_module.reg_policy is not None:
-                td.set(_BC_COND_KEY, self.agent.bc_condition(obs))
-        with self._autocast():
-            out = loss_module(td)
-            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-        grad_norm, finite = self._step(loss, self.policy_params, self.policy_optim)
-        metrics = {key: value.detach() for key, value in out.items()}
-        metrics["grad_norm_policy"] = grad_norm
-        metrics["skipped_policy"] = float(not finite)
-        return metrics
-
-    def _step(self, loss: torch.Tensor, params: list, optim: torch.optim.Optimizer):
-        """``(grad_norm, finite)``: backward, clipping, and the optimizer step only when the
-        loss and gradient norm are finite (else the parameters and optimizer state stay as
-        they were). The check reads one value from the device per update."""
-        optim.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = clip_grad_norm_(params, self.cfg.optim.grad_clip)
-        finite = bool(torch.isfinite(loss.detach()) & torch.isfinite(grad_norm))
-        if finite:
-            optim.step()
-        return grad_norm, finite
-
-    def _bc_update(self, batch: TensorDictBase) -> dict[str, float]:
-        return self._policy_update(batch, self.bc_loss)
-
-    def _online_update(self) -> dict[str, float]:
-        t = self.state.updates
-        batch = self.buffer.sample(t).to(self.device)
-        metrics = self._model_update(batch)
-        if self.cfg.online.policy_target == "offline":  # the bc_continued control: Eq. (4)
-            metrics.update(self._bc_update(self.buffer.sample_offline().to(self.device)))
-        else:
-            self.distill_loss.reg_coef = self.reg_schedule(t)
-            metrics.update(self._policy_update(batch, self.distill_loss))
-            metrics["lambda"] = self.distill_loss.reg_coef
-        self.agent.update_ema()
-        metrics["beta"] = self.buffer.beta(t)
-        metrics["online_fraction"] = batch.get("is_online")[:, 0].float().mean()
-        self.state.updates += 1
-        return metrics
-
-    def _build_distill_loss(self) -> None:
-        if self.distill_loss is None:
-            self.distill_loss = self._policy_loss(
-                reg_actor=self.agent.bc_actor, reg_coef=self.reg_schedule(self.state.updates)
-            )
-
-    def _policy_loss(self, **kwargs) -> DiffusionBCLoss:
-        """Eq. (4) (Eq. (5) with ``reg_actor``) on the conditions :meth:`_policy_update` sets."""
-        loss = DiffusionBCLoss(self.agent.actor, **kwargs)
-        loss.set_keys(cond=POLICY_COND_KEY, reg_cond=_BC_COND_KEY)
-        return loss
-
-    def _autocast(self):
-        """bfloat16 autocast of the update's forwards where ``optim.precision`` resolves to it."""
-        return torch.autocast(
-            self.device.type, dtype=self.amp_dtype or torch.float32, enabled=bool(self.amp_dtype)
-        )
+        return metrics | self.timer.rates()
 
     # ------------------------------------------------------------------ evaluation
     def _evaluate(self, mode: str, *, bc: bool = False) -> EvalResult:
@@ -615,81 +401,18 @@ class MODIPTrainer:
             if self.cfg.task.sparse:
                 metrics[f"{mode}_success_rate"] = result.success_rate
         self.state.history.append(entry)
-        self._log("eval", metrics, self.state.env_steps)
-        write_results(self.run_dir, self._results())
+        log_scalars(self.logger, "eval", metrics, self.state.env_steps)
+        write_results(self.run_dir, run_results(self.cfg, self.state, self.run_dir))
 
     # ------------------------------------------------------------------ plumbing
-    def _make_collector(self):
-        cfg, state = self.cfg, self.state
-        planner = self.agent.planner(cfg.planner)
-        primer = planner.make_primer()
-        seed = cfg.seed + state.env_steps  # a resumed run does not replay the same episodes
-        env_fns = [
-            partial(_make_collect_env, cfg.task, seed + i, primer)
-            for i in range(cfg.online.num_envs)
-        ]
-        kwargs = dict(
-            frames_per_batch=cfg.online.frames_per_batch,
-            total_frames=-1,
-            policy_device=self.device,
-            env_device="cpu",
-            storing_device="cpu",
-            # The primer already resets the warm start; no InitTracker needed.
-            auto_register_policy_transforms=False,
-            ray_address=cfg.online.ray_address,  # read by online.collector=ray only
-        )
-        return OnlineCollector(cfg.online.collector, env_fns, planner, **kwargs), planner
-
-    def _log(self, prefix: str, metrics: dict[str, float], step: int) -> None:
-        if self.logger is None:
-            return
-        for key, value in metrics.items():
-            if math.isfinite(value):
-                self.logger.log_scalar(f"{prefix}/{key}", value, step=step)
-
-    def _results(self) -> dict:
-        cfg, state = self.cfg, self.state
-        last = state.history[-1] if state.history else {}
-        return {
-            "task": cfg.task.name,
-            "dataset": cfg.task.dataset,
-            "seed": cfg.seed,
-            "preset": cfg.preset,
-            "recipe": cfg.recipe,
-            "ablation": cfg.ablation,
-            "metric": "success_rate" if cfg.task.sparse else "return",
-            "bc": state.bc_eval,
-            "modip": last.get("planner"),
-            "policy": last.get("policy"),
-            "env_steps": state.env_steps,
-            "updates": state.updates,
-            "wall_time_s": state.timings.get("total_s", 0.0),
-            "stage_times_s": dict(state.timings),
-            "history": [
-                {k: (v["metric"] if isinstance(v, dict) else v) for k, v in entry.items()}
-                for entry in state.history
-            ],
-            "run_dir": str(self.run_dir),
-        }
-
     def _finish(self) -> dict:
-        results = self._results()
+        results = run_results(self.cfg, self.state, self.run_dir)
         write_results(self.run_dir, results)
         plot_learning_curve(self.run_dir, self.state.history, self.state.bc_eval, results["metric"])
         return results
 
     def _load(self, ckpt: dict) -> None:
-        agent_state = ckpt["agent"]
-        other_actor = (
-            TrainConfig.from_checkpoint(ckpt["config"]).policy.kind != self.cfg.policy.kind
-        )
-        if other_actor:  # init_from a model stage with another prior: its actor is not this one
-            agent_state = {k: agent_state[k] for k in ("world_model", "critic")}
-        self.agent.load_agent_state(agent_state)
-        self.model_loss.load_state_dict(ckpt["model_loss"])
-        self.model_optim.load_state_dict(ckpt["model_optim"])
-        if not other_actor:
-            self.policy_optim.load_state_dict(ckpt["policy_optim"])
+        load_training_state(self.agent, ckpt, self.cfg)
         saved = dict(ckpt["state"])
         # Checkpoints from before the loop kept "next ..." counters; episode ids are the buffer's.
         ckpt["buffer"].setdefault("next_episode", saved.get("next_episode", 0))
@@ -706,45 +429,6 @@ def _mean(logs: dict[str, list]) -> dict[str, float]:
         for key, values in logs.items()
         if values
     }
-
-
-def load_pretrained(cfg: TrainConfig) -> dict:
-    """The checkpoint ``cfg.init_from`` names, checked to be taken at the end of a model stage
-    with the settings ``cfg`` has outside :data:`AFTER_MODEL_STAGE`; else one ConfigError."""
-    path = Path(cfg.init_from)
-    hint = f"point init_from at a run's {PRETRAINED_CHECKPOINT} (written when its model stage ends)"
-    try:
-        ckpt = load_checkpoint(path)
-    except (FileNotFoundError, CheckpointError) as err:
-        raise ConfigError(f"init_from: {err}; {hint}") from err
-    state = ckpt.get("state", {})
-    if (state.get("stage"), state.get("stage_step")) != ("bc", 0):
-        where = f"stage {state.get('stage')}, update {state.get('stage_step')}"
-        raise ConfigError(f"init_from: {path} is not the end of a model stage ({where}); {hint}")
-    saved = _flat(TrainConfig.from_checkpoint(ckpt["config"]).to_dict())
-    new = _flat(cfg.to_dict())
-    changed = [
-        f"{key} ({saved.get(key)!r} -> {new.get(key)!r})"
-        for key in sorted(saved.keys() | new.keys())
-        if saved.get(key) != new.get(key) and not key_within(key, AFTER_MODEL_STAGE)
-    ]
-    if changed:
-        raise ConfigError(
-            f"init_from: {path} was pretrained with other settings: {', '.join(changed)}; "
-            f"a run started from it may change only {', '.join(AFTER_MODEL_STAGE)}"
-        )
-    return ckpt
-
-
-def _flat(data: dict, prefix: str = "") -> dict:
-    """A nested config dict as ``{"a.b": value}``."""
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def train(cfg: TrainConfig, **kwargs) -> dict:
