@@ -82,7 +82,8 @@ def make_optimizers(
 
     ``foreach``: multi-tensor Adam. Not ``fused=True``: the fused kernel does not bump the
     parameters' version counters, by which the planner's fused evaluator sees new weights.
-    The trainer clips the gradients of exactly the parameters these optimizers hold.
+    The update (:class:`MODIPUpdate`) clips the gradients of exactly the parameters these
+    optimizers hold.
     """
     model_params = [p for p in model_loss.parameters() if p.requires_grad]
     model_optim = torch.optim.Adam(model_params, lr=cfg.optim.lr, foreach=True)

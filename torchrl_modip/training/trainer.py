@@ -3,6 +3,9 @@ fine-tuning with the DP-guided planner as the collecting policy.
 
 Stages, in order, each resumable from a checkpoint taken inside it:
 
+The update maths is the agent's (:class:`~torchrl_modip.training.update.MODIPUpdate`, reached
+as ``MODIPAgent.update_model`` / ``update_bc`` / ``update``); this module is the loop.
+
 1. ``model``: world model + critic on offline slices with :class:`MODIPLoss` (Eq. (3)), EMA
    targets by ``SoftUpdate``. Skipped by the ``offline.pretrain=false`` ablation.
 2. ``bc``: the chunk policy behaviour-cloned on offline chunks (Eq. (4)), conditioned on the
@@ -16,9 +19,7 @@ Stages, in order, each resumable from a checkpoint taken inside it:
    planner; each batch enters the online part of the :class:`OfflineOnlineBuffer`, then
    ``updates_per_step`` x batch-size updates follow on ``beta(t)``-mixed minibatches: the
    model loss, and the DP distillation of the planner's chunks with the frozen-BC regulariser
-   weighted by ``lambda(t)`` (Eq. (5), App. C). Both schedules count online updates.
-   (``online.policy_target=offline``, the ``bc_continued`` control: the DP's step is Eq. (4)
-   on an offline-only batch instead.)
+   weighted by ``lambda(t)`` (Eq. (5), App. C); both schedules count online updates.
    Evaluation every ``eval.every`` env steps (policy alone and planner, deterministic, on their
    own env instance); checkpoints every ``online.checkpoint_every`` env steps.
 5. ``done``: final evaluation, ``results.json``, ``learning_curve.png``.
@@ -116,9 +117,6 @@ class MODIPTrainer:
         run_dir: where outputs go; default: :func:`~torchrl_modip.training.outputs.resolve_run_dir`.
         factories: the ``make_*`` functions the parts are built with; default: those of
             :mod:`~torchrl_modip.training.factories`; replace one to swap that part.
-
-    The update maths is the agent's (:meth:`MODIPAgent.update`, ``update_model``,
-    ``update_bc``); the trainer samples the batches, counts, evaluates, logs and checkpoints.
 
     ``cfg.resume=True`` continues the run directory's last checkpoint with ``cfg`` as given:
     pass the checkpoint's saved config (``load_checkpoint(path)["config"]``) with only the
