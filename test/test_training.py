@@ -421,6 +421,29 @@ def test_same_seed_same_run(minari_root, tmp_path):
     assert runs[0]["history"] != runs[2]["history"]  # and the seed matters
 
 
+def test_agent_update_owns_the_online_update(minari_root, tmp_path):
+    """``MODIPAgent.update(batch, step)`` is the whole online update: the model and the DP both
+    step, the regulariser is weighted by ``lambda(step)`` (not by a counter of its own), and an
+    agent rebuilt only to act names what it lacks."""
+    cfg = hopper_cfg(minari_root, tmp_path, "schedule.lambda0=1.0", "schedule.lambda_final=0.2")
+    trainer = MODIPTrainer(cfg)
+    agent = trainer.agent
+    agent.freeze_bc()
+    nets = (agent.world_model, agent.critic, agent.actor)
+    before = [[p.detach().clone() for p in net.parameters()] for net in nets]
+    for step, expected in ((cfg.schedule.lambda_steps, 0.2), (0, 1.0)):
+        metrics = agent.update(trainer.buffer.sample(0), step)
+        assert metrics["lambda"] == pytest.approx(expected)
+        assert metrics["skipped_model"] == metrics["skipped_policy"] == 0.0
+    for net, old in zip(nets, before):
+        assert any(not torch.equal(a, p) for a, p in zip(old, net.parameters()))
+    assert trainer.state.updates == 0  # the loop's counter is the trainer's
+    trainer.save()
+    acting, _ = load_agent(trainer.run_dir / "checkpoints" / "last.pt")
+    with pytest.raises(RuntimeError, match="no losses or optimizers"):
+        acting.update(trainer.buffer.sample(0), 0)
+
+
 def test_fused_planner_sees_every_optimizer_step(minari_root, tmp_path):
     """After online updates the planner's fused evaluator scores with the updated weights (the
     optimizer must bump the parameters' version counters; fused Adam does not)."""
