@@ -20,6 +20,7 @@ from torchrl_modip.training.factories import (
     make_optimizers,
 )
 from torchrl_modip.training.schedules import LinearSchedule
+from torchrl_modip.training.state import TrainState
 from torchrl_modip.training.tasks import (
     dataset_is_absent,
     ensure_task_dataset,
@@ -27,7 +28,7 @@ from torchrl_modip.training.tasks import (
     local_dataset_id,
     make_task_env,
 )
-from torchrl_modip.training.trainer import MODIPTrainer, TrainState, train
+from torchrl_modip.training.trainer import MODIPTrainer, train
 
 __all__ = [
     "ConfigError",

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from torchrl.record.loggers.mlflow import MLFlowLogger
@@ -202,6 +203,15 @@ def run_results(cfg: TrainConfig, state: Any, run_dir: Path) -> dict:
             for entry in state.history
         ],
         "run_dir": str(run_dir),
+    }
+
+
+def mean_metrics(logs: dict[str, list]) -> dict[str, float]:
+    """Means of logged values (floats or 0-d tensors), read from the device once per key."""
+    return {
+        key: torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in values]).mean().item()
+        for key, values in logs.items()
+        if values
     }
 
 

@@ -45,7 +45,6 @@ import dataclasses
 import sys
 import time
 from collections import defaultdict
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -73,6 +72,7 @@ from torchrl_modip.training.outputs import (
     check_writable,
     log_scalars,
     make_logger,
+    mean_metrics,
     plot_learning_curve,
     resolve_run_dir,
     run_results,
@@ -86,26 +86,11 @@ from torchrl_modip.training.setup import (
     open_checkpoint,
     seed_everything,
 )
+from torchrl_modip.training.state import TrainState
 from torchrl_modip.training.timing import Timer, due
 from torchrl_modip.training.update import REG_TARGET_KEY
 
 STAGES = ("model", "bc", "bc_eval", "online", "done")
-
-
-@dataclass
-class TrainState:
-    """Counters a checkpoint restores (besides networks, optimizers, buffer and RNG)."""
-
-    stage: str = "model"
-    stage_step: int = 0  # updates done in the current offline stage
-    env_steps: int = 0  # online env steps collected
-    updates: int = 0  # online updates done: t of beta(t) and lambda(t)
-    update_credit: float = 0.0  # fractional updates carried to the next batch
-    skipped_updates: int = 0  # updates skipped for a non-finite loss or gradient, all stages
-    env_errors: int = 0  # collection env steps that raised (env rebuilt, episode truncated)
-    bc_eval: dict | None = None
-    history: list = field(default_factory=list)  # one dict per evaluation
-    timings: dict = field(default_factory=dict)  # wall seconds per stage
 
 
 class MODIPTrainer:
@@ -250,7 +235,7 @@ class MODIPTrainer:
                 bar.update()
                 before, end = state.stage_step - 1, state.stage_step == steps
                 if end or due(before, state.stage_step, cfg.offline.log_every):
-                    means = _mean(logs)
+                    means = mean_metrics(logs)
                     log_scalars(self.logger, f"pretrain_{stage}", means, state.stage_step)
                     bar.set_postfix(loss=f"{sum(means.values()):.3f}")
                     logs.clear()
@@ -362,7 +347,7 @@ class MODIPTrainer:
     def _train_metrics(self, logs: dict[str, list]) -> dict[str, float]:
         """Means of the updates' metrics since the last log line, the run's counters, and the
         loop's rates from the timer's window."""
-        metrics = _mean(logs)
+        metrics = mean_metrics(logs)
         metrics.update(skipped_updates=self.state.skipped_updates, env_errors=self.state.env_errors)
         return metrics | self.timer.rates()
 
@@ -414,19 +399,9 @@ class MODIPTrainer:
         saved = dict(ckpt["state"])
         # Checkpoints from before the loop kept "next ..." counters; episode ids are the buffer's.
         ckpt["buffer"].setdefault("next_episode", saved.get("next_episode", 0))
-        known = {f.name for f in dataclasses.fields(TrainState)}
-        self.state = TrainState(**{k: v for k, v in saved.items() if k in known})
+        self.state = TrainState.from_checkpoint(saved)
         self.buffer.load_state_dict(ckpt["buffer"])
         set_rng_state(ckpt["rng"])
-
-
-def _mean(logs: dict[str, list]) -> dict[str, float]:
-    """Means of logged values (floats or 0-d tensors), read from the device once per key."""
-    return {
-        key: torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in values]).mean().item()
-        for key, values in logs.items()
-        if values
-    }
 
 
 def train(cfg: TrainConfig, **kwargs) -> dict:
