@@ -56,7 +56,12 @@ from torchrl_modip.training import (
 )
 from torchrl_modip.training.checkpoint import load_checkpoint_or_previous
 from torchrl_modip.training.config import key_within
-from torchrl_modip.training.outputs import CHECKPOINT, PREVIOUS_CHECKPOINT, resolve_run_dir
+from torchrl_modip.training.outputs import (
+    CHECKPOINT,
+    PREVIOUS_CHECKPOINT,
+    lock_run_dir,
+    resolve_run_dir,
+)
 from torchrl_modip.training.trainer import load_pretrained
 
 CONFIG_MODULE = "torchrl_modip.configs"
@@ -161,8 +166,12 @@ def resume_config(data: dict, overrides: Sequence[str]) -> TrainConfig:
     run_dir = resolve_run_dir(
         TrainConfig.from_dict(which | {"task": {"name": data["task"]["name"]}, "resume": True})
     )
-    # The trainer's own fallback: an unusable last.pt is replaced by previous.pt, said once here.
-    ckpt, note = load_checkpoint_or_previous(run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT)
+    # The trainer's own fallback: an unusable last.pt is replaced by previous.pt, said once here
+    # (under the run's lock: a run in progress is refused before its files are touched).
+    with lock_run_dir(run_dir):
+        ckpt, note = load_checkpoint_or_previous(
+            run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT
+        )
     if note:
         print(f"resume: {note}", file=sys.stderr)
     saved = TrainConfig.from_checkpoint(ckpt["config"])

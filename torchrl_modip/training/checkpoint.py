@@ -29,13 +29,76 @@ class CheckpointError(ValueError):
 
 
 def keep_copy(src: Path, dst: Path) -> None:
-    """Atomically make ``dst`` a copy of ``src`` (a hard link where the filesystem has them)."""
+    """Atomically make ``dst`` hold ``src``'s content as a hard link (a copy where the
+    filesystem has no links). Only for a ``src`` that is replaced, never rewritten in place,
+    next: the rotation of ``last.pt`` into ``previous.pt``."""
+    if dst.exists() and os.path.samefile(src, dst):
+        return  # already one file (rename() between two links of one file does nothing)
     tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
     try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copy2(src, tmp)
-    os.replace(tmp, dst)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copy2(src, tmp)
+        os.replace(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def copy_file(src: Path, dst: Path) -> None:
+    """Atomically make ``dst`` an independent copy of ``src`` (own data, fsync'ed): a file
+    that must survive whatever later happens to ``src``, such as the model stage's checkpoint
+    beside the rotating ``last.pt``."""
+    tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}")
+    try:
+        with open(src, "rb") as fin, open(tmp, "wb") as fout:
+            shutil.copyfileobj(fin, fout)
+            fout.flush()
+            os.fsync(fout.fileno())
+        os.replace(tmp, dst)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    _fsync_dir(dst.parent)
+
+
+def _fsync_dir(directory: Path) -> None:
+    dir_fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+class _WriteRecorder:
+    """A binary file that keeps the ``OSError`` of a failed write: ``torch.save`` turns it
+    into a ``RuntimeError`` without the errno (``unexpected pos ...``), so a full disk would
+    not read as one."""
+
+    def __init__(self, file):
+        self.file, self.error = file, None
+
+    def write(self, data) -> int:
+        try:
+            return self.file.write(data)
+        except OSError as err:
+            self.error = err
+            raise
+
+    def flush(self) -> None:
+        self.file.flush()
+
+
+def _torch_save(state: dict[str, Any], file) -> None:
+    """``torch.save`` to an open file; a failed write raises its own ``OSError``."""
+    recorder = _WriteRecorder(file)
+    try:
+        torch.save(state, recorder)
+        file.flush()
+    except RuntimeError as err:
+        if recorder.error is not None:
+            raise recorder.error from err
+        raise
 
 
 def save_checkpoint(
@@ -52,8 +115,7 @@ def save_checkpoint(
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            torch.save(state, f)
-            f.flush()
+            _torch_save(state, f)
             os.fsync(f.fileno())
         if previous is not None and path.is_file():
             keep_copy(path, Path(previous))
@@ -61,11 +123,7 @@ def save_checkpoint(
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)
-    finally:
-        os.close(dir_fd)
+    _fsync_dir(path.parent)
     return path
 
 
@@ -103,8 +161,8 @@ def load_checkpoint_or_previous(path: Path, previous: Path) -> tuple[dict, str |
     is good, the previous one with a one-line ``note`` saying so.
 
     On the fallback the bad file is moved to ``<path>.corrupt`` (kept for inspection) and
-    ``previous`` becomes the latest again, so the next save does not rotate the bad file
-    into ``previous``.
+    ``previous`` becomes the latest again (a copy: a later in-place damage to one of the two
+    leaves the other), so the next save does not rotate the bad file into ``previous``.
     """
     try:
         return load_checkpoint(path), None
@@ -113,7 +171,7 @@ def load_checkpoint_or_previous(path: Path, previous: Path) -> tuple[dict, str |
             raise
         ckpt = load_checkpoint(previous)
         os.replace(path, path.with_name(f"{path.name}.corrupt"))
-        keep_copy(previous, path)
+        copy_file(previous, path)
         return ckpt, f"{err}; resuming from the previous checkpoint {previous} instead"
 
 
@@ -136,3 +194,18 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def check_same_dataset(ckpt: dict, fingerprint: str, dataset: str, checkpoint: Path) -> None:
+    """Refuse to continue ``ckpt`` on data other than it was trained on: a dataset id (or file)
+    re-recorded since holds other data under the same name, and the resumed networks, buffer
+    and normalisation would silently train on it. Checkpoints without a fingerprint (from
+    before it was stored) are not checked."""
+    saved = ckpt.get("dataset_fingerprint")
+    if saved is not None and saved != fingerprint:
+        raise CheckpointError(
+            f"{checkpoint}: the run was trained on dataset {dataset} with fingerprint {saved}, "
+            f"but {dataset} now holds other data (fingerprint {fingerprint}); restore the "
+            "dataset the run was trained on to resume it, or start a new run on these data "
+            "(resume=false, another run_dir)"
+        )

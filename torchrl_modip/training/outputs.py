@@ -10,18 +10,28 @@ Layout of one run::
                                <exp_name>/events.* (TensorBoard), mlflow.db (MLflow),
                                wandb/offline-run-* (W&B offline)
 
-Every path is derived from the run directory the run is in, never stored in a checkpoint: a
-copied or moved run writes into its own directory.
         results.json           BC and MODIP evaluations, env steps, wall time per stage
         learning_curve.png     eval metric vs env steps, BC level as a line
+        .lock                  flock'ed by the process running the run (holds its pid)
+
+Every path is derived from the run directory the run is in, never stored in a checkpoint: a
+copied or moved run writes into its own directory. One process at a time runs a directory
+(:func:`lock_run_dir`); a copy that shares files with its original through hard links
+(``cp -al``) gets its own copies of them before it writes (:func:`break_hard_links`).
 """
 
 from __future__ import annotations
 
+import errno
+import fcntl
 import json
 import os
+import shutil
+import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +39,17 @@ import yaml
 from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from torchrl.record.loggers.mlflow import MLFlowLogger
 
+from torchrl_modip.runtime import RunStopped
 from torchrl_modip.training.config import ConfigError, TrainConfig
 
 CHECKPOINT = Path("checkpoints") / "last.pt"
 PREVIOUS_CHECKPOINT = Path("checkpoints") / "previous.pt"
 # The checkpoint at the end of the model stage, kept for init_from (variants share pretraining).
 PRETRAINED_CHECKPOINT = Path("checkpoints") / "pretrained_model.pt"
+LOCK = Path(".lock")
+# A write that fails for want of room: the run stops with one line, its last checkpoint intact.
+NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+_PROBE_BYTES = 64 * 1024  # written at start: a full filesystem is refused before any work
 
 
 def run_group(cfg: TrainConfig) -> Path:
@@ -67,12 +82,122 @@ def check_writable(run_dir: Path) -> None:
     directory = run_dir / CHECKPOINT.parent
     try:
         directory.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=directory):
-            pass
+        with tempfile.TemporaryFile(dir=directory) as probe:
+            probe.write(bytes(_PROBE_BYTES))
+            probe.flush()
+            os.fsync(probe.fileno())
     except OSError as err:
         raise ConfigError(
             f"run_dir: cannot write checkpoints in {directory} ({err.strerror or err})"
         ) from err
+
+
+class RunLock:
+    """An exclusive ``flock`` on ``<run_dir>/.lock``, held while a process runs the directory.
+    The kernel drops it when the process ends, however it ends (SIGKILL included), so there is
+    never a stale lock to clean up."""
+
+    def __init__(self, fd: int | None):
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the last descriptor drops the flock
+            self._fd = None
+
+    def __enter__(self) -> RunLock:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+    def __del__(self) -> None:
+        self.release()
+
+
+def lock_run_dir(run_dir: Path) -> RunLock:
+    """Take ``run_dir``'s lock, or raise a one-line ``ConfigError`` naming the process that
+    holds it: two processes resuming one run would both append the same steps to its logs and
+    overwrite each other's checkpoints."""
+    path = run_dir / LOCK
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if path.is_file() and path.stat().st_nlink > 1:
+        path.unlink()  # a hard-linked copy's lock file is its original's: take a file of our own
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+        os.close(fd)
+        raise ConfigError(
+            f"run_dir: {run_dir} is in use by another process (pid {holder}, holding {path}); "
+            "wait for that run to end or stop it, then resume=true"
+        ) from None
+    except OSError:  # a filesystem without flock (some network mounts): run unlocked
+        return RunLock(fd)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return RunLock(fd)
+
+
+def break_hard_links(run_dir: Path) -> int:
+    """Give every file of ``run_dir`` that shares its data with another path (``st_nlink > 1``,
+    as after ``cp -al``) a copy of its own, before the run writes into any of them in place (the
+    CSV logs append, MLflow's SQLite file and the learning-curve PNG are rewritten in place):
+    else the copy's writes would land in the original's files. Returns how many were copied."""
+    copied = 0
+    for path in sorted(run_dir.rglob("*")):
+        if path.is_symlink() or not path.is_file() or path.stat().st_nlink < 2:
+            continue
+        tmp = path.with_name(f".{path.name}.unlink-{os.getpid()}")
+        shutil.copy2(path, tmp)
+        os.replace(tmp, path)
+        copied += 1
+    if copied:
+        print(
+            f"resume: {copied} file(s) of {run_dir} were hard links shared with another "
+            "directory (a cp -al copy); each now has its own copy",
+            file=sys.stderr,
+        )
+    return copied
+
+
+def checkpoint_note(path: Path, kept: str = "is intact") -> str:
+    """What is true of the last checkpoint when a run stops: it is there (and ``kept``), or
+    none was written yet."""
+    if path.is_file():
+        return f"the last checkpoint {path} {kept}"
+    return f"no checkpoint was written yet ({path} does not exist)"
+
+
+@contextmanager
+def stop_on_full_disk(checkpoint: Path) -> Iterator[None]:
+    """A write that fails for want of room (disk full, quota, file-size limit), anywhere in the
+    block (a log line, ``results.json``, the plot), stops the run with one ``error:`` line
+    (:class:`RunStopped`, code 1) instead of a traceback from inside a logger."""
+    try:
+        yield
+    except OSError as err:
+        if err.errno not in NO_ROOM:
+            raise
+        what = err.filename or "the run directory"
+        raise RunStopped(
+            f"error: cannot write {what} ({err.strerror}); {checkpoint_note(checkpoint)}: "
+            "free space, then resume=true",
+            1,
+        ) from err
+
+
+def warn_skipped(stage: str, skipped: int) -> None:
+    """One line when a stage skipped updates (non-finite loss or gradient): a run that skips
+    some but not ``optim.max_nonfinite`` in a row still ends, and should not end silently."""
+    if skipped:
+        print(
+            f"warning: stage {stage} skipped {skipped} update(s) with a non-finite loss or "
+            "gradient (counted in train/skipped_updates and results.json); check the data for "
+            "extreme values",
+            file=sys.stderr,
+        )
 
 
 def write_config(cfg: TrainConfig, run_dir: Path) -> None:
@@ -162,7 +287,10 @@ def _rewrite_csv(logger: Logger, state: dict) -> None:
     for name, rows in scalars.items():
         path = directory / f"{name}.csv"
         path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text("".join(f"{step},{float(value)}\n" for step, value in rows))
+        # Replaced, not rewritten in place: a file shared with another run is left alone.
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text("".join(f"{step},{float(value)}\n" for step, value in rows))
+        os.replace(tmp, path)
 
 
 def write_json(path: Path, data: dict) -> Path:

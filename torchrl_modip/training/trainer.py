@@ -34,8 +34,11 @@ online after the current batch's updates and bookkeeping (a stop mid-batch would
 batch's log line and evaluation undone);
 an unusable ``last.pt`` is replaced by ``previous.pt`` on resume; an unwritable run directory
 is refused before any work, a failed checkpoint write stops the run with the previous
-checkpoint intact; updates with a non-finite loss or gradient are skipped and counted, and
+checkpoint intact, as does a full disk at any other write (logs, results); updates with a
+non-finite loss or gradient are skipped, counted (a warning line, ``results.json``), and
 ``optim.max_nonfinite`` of them in a row stop the run without overwriting the last checkpoint.
+One process at a time runs a run directory (a lock, refused by name), and a resume refuses
+a dataset whose fingerprint differs from the one its checkpoint was trained on.
 """
 
 from __future__ import annotations
@@ -57,14 +60,15 @@ from torch.nn.utils import clip_grad_norm_
 from torchrl.envs import EnvBase, RewardSum, Transform
 from tqdm import tqdm
 
-from torchrl_modip.data import check_dataset_matches_env
+from torchrl_modip.data import check_dataset_matches_env, dataset_fingerprint
 from torchrl_modip.modules import POLICY_COND_KEY
 from torchrl_modip.objectives import DiffusionBCLoss
 from torchrl_modip.runtime import RunStopped, StopSignals, resolve_precision
 from torchrl_modip.training.checkpoint import (
     CHECKPOINT_VERSION,
     CheckpointError,
-    keep_copy,
+    check_same_dataset,
+    copy_file,
     load_checkpoint,
     load_checkpoint_or_previous,
     rng_state,
@@ -80,10 +84,15 @@ from torchrl_modip.training.outputs import (
     CHECKPOINT,
     PRETRAINED_CHECKPOINT,
     PREVIOUS_CHECKPOINT,
+    break_hard_links,
     check_writable,
+    checkpoint_note,
+    lock_run_dir,
     make_logger,
     plot_learning_curve,
     resolve_run_dir,
+    stop_on_full_disk,
+    warn_skipped,
     write_config,
     write_results,
 )
@@ -178,8 +187,10 @@ class MODIPTrainer:
     ):
         self.run_dir = Path(run_dir) if run_dir is not None else resolve_run_dir(cfg)
         check_writable(self.run_dir)  # before any work, not at the first checkpoint
+        self._lock = lock_run_dir(self.run_dir)  # held until train() returns or raises
         ckpt = None
         if cfg.resume:
+            break_hard_links(self.run_dir)
             ckpt, note = load_checkpoint_or_previous(
                 self.run_dir / CHECKPOINT, self.run_dir / PREVIOUS_CHECKPOINT
             )
@@ -197,6 +208,11 @@ class MODIPTrainer:
         self.eval_env = factories.make_eval_env(cfg)
         offline = load_task_dataset(cfg.task) if dataset is None else dataset
         check_dataset_matches_env(offline, self.eval_env, name=cfg.task.dataset)
+        self.dataset_fingerprint = dataset_fingerprint(offline)
+        if cfg.resume:
+            check_same_dataset(
+                ckpt, self.dataset_fingerprint, cfg.task.dataset, self.run_dir / CHECKPOINT
+            )
         obs_dim = self.eval_env.observation_spec["observation"].shape[-1]
         action_dim = self.eval_env.action_spec.shape[-1]
 
@@ -247,22 +263,25 @@ class MODIPTrainer:
             "online": self._online,
         }
         try:
-            with self._stop:
+            with self._stop, stop_on_full_disk(self.run_dir / CHECKPOINT):
                 while self.state.stage != "done":
+                    skipped = self.state.skipped_updates
                     stages[self.state.stage]()
+                    warn_skipped(self.state.stage, self.state.skipped_updates - skipped)
                     self.timer.add("total_s", time.perf_counter() - start)
                     start = time.perf_counter()
                     self.state.stage = STAGES[STAGES.index(self.state.stage) + 1]
                     self.state.stage_step = 0
                     self.save()
                     if self.state.stage == "bc":  # the model stage's end, for init_from
-                        keep_copy(self.run_dir / CHECKPOINT, self.run_dir / PRETRAINED_CHECKPOINT)
+                        copy_file(self.run_dir / CHECKPOINT, self.run_dir / PRETRAINED_CHECKPOINT)
                     self._stop_if_signalled(saved=True)
             return self._finish()
         except RunStopped as stop:
             print(stop, file=sys.stderr)
             raise
         finally:
+            self._lock.release()
             if self.logger is not None and hasattr(self.logger, "close"):
                 self.logger.close()
 
@@ -281,6 +300,7 @@ class MODIPTrainer:
             "state": dataclasses.asdict(self.state),
             "buffer": self.buffer.state_dict(),  # online part; the offline part is reloaded
             "rng": rng_state(),
+            "dataset_fingerprint": self.dataset_fingerprint,  # resume refuses other data
             "logger": None if self.logger is None else self.logger.state_dict(),
         }
         path = self.run_dir / CHECKPOINT
@@ -288,8 +308,8 @@ class MODIPTrainer:
             return save_checkpoint(state, path, previous=self.run_dir / PREVIOUS_CHECKPOINT)
         except OSError as err:
             raise RunStopped(
-                f"error: cannot write checkpoint {path} ({err.strerror or err}); the previous "
-                "checkpoint is intact: free space or fix permissions, then resume=true",
+                f"error: cannot write checkpoint {path} ({err.strerror or err}); "
+                f"{checkpoint_note(path)}: free space or fix permissions, then resume=true",
                 1,
             ) from err
 
@@ -323,8 +343,8 @@ class MODIPTrainer:
         if self._nonfinite_streak >= limit:
             raise RunStopped(
                 f"error: {limit} consecutive updates had a non-finite loss or gradient "
-                f"(optim.max_nonfinite={limit}), all skipped; stopped without saving, "
-                f"{self.run_dir / CHECKPOINT} is from before the divergence",
+                f"(optim.max_nonfinite={limit}), all skipped; stopped without saving: "
+                + checkpoint_note(self.run_dir / CHECKPOINT, "is from before the divergence"),
                 1,
             )
 
@@ -658,6 +678,8 @@ class MODIPTrainer:
             "policy": last.get("policy"),
             "env_steps": state.env_steps,
             "updates": state.updates,
+            "skipped_updates": state.skipped_updates,  # non-finite loss or gradient
+            "env_errors": state.env_errors,
             "wall_time_s": state.timings.get("total_s", 0.0),
             "stage_times_s": dict(state.timings),
             "history": [
@@ -669,8 +691,11 @@ class MODIPTrainer:
 
     def _finish(self) -> dict:
         results = self._results()
-        write_results(self.run_dir, results)
-        plot_learning_curve(self.run_dir, self.state.history, self.state.bc_eval, results["metric"])
+        with stop_on_full_disk(self.run_dir / CHECKPOINT):
+            write_results(self.run_dir, results)
+            plot_learning_curve(
+                self.run_dir, self.state.history, self.state.bc_eval, results["metric"]
+            )
         return results
 
     def _load(self, ckpt: dict) -> None:
