@@ -32,6 +32,7 @@ on the command line (``task.dataset=...``) is never replaced: if it is missing, 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import sys
 from collections.abc import Sequence
@@ -168,7 +169,7 @@ def resume_config(data: dict, overrides: Sequence[str]) -> TrainConfig:
     )
     # The trainer's own fallback: an unusable last.pt is replaced by previous.pt, said once here
     # (under the run's lock: a run in progress is refused before its files are touched).
-    with lock_run_dir(run_dir):
+    with lock_run_dir(run_dir) if run_dir.is_dir() else contextlib.nullcontext():
         ckpt, note = load_checkpoint_or_previous(
             run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT
         )

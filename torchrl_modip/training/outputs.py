@@ -120,7 +120,6 @@ def lock_run_dir(run_dir: Path) -> RunLock:
     holds it: two processes resuming one run would both append the same steps to its logs and
     overwrite each other's checkpoints."""
     path = run_dir / LOCK
-    run_dir.mkdir(parents=True, exist_ok=True)
     if path.is_file() and path.stat().st_nlink > 1:
         path.unlink()  # a hard-linked copy's lock file is its original's: take a file of our own
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
