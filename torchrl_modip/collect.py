@@ -29,6 +29,13 @@ Behaviour policies (``policy=``):
 replay buffer of a ``behaviour`` run, up to the transitions collected until snapshot ``upto``
 (D4RL's ``medium-replay``), as a Minari dataset (``collect_replay``).
 
+Recording is all or nothing: episodes are recorded into a hidden staging root inside the Minari
+root (``.collect-<pid>-*``, invisible to Minari) and the finished dataset is moved under its id
+at the end, swapped atomically with the old one under ``overwrite=true``. Interrupted
+(SIGINT/SIGTERM: one line, exit 130/143), failed or out of room, nothing appears under the id
+and an old dataset is left as it was. Room is checked before every episode against what the
+episode will write (the HDF5 library crashes the process on a write to a full disk).
+
 ``action_noise=<std>`` adds Gaussian noise of that standard deviation to every action, clipped to
 [-1, 1] (numpy generator seeded with ``[seed, 1]``): D4RL-style data from a deterministic policy
 with some spread of actions and states.
@@ -36,9 +43,18 @@ with some spread of actions and states.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import errno
+import os
+import resource
+import shutil
+import signal
 import sys
+import tempfile
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import gymnasium as gym
@@ -46,6 +62,7 @@ import minari
 import numpy as np
 import torch
 from minari.data_collector import EpisodeBuffer
+from minari.namespace import create_namespace, list_local_namespaces
 from tensordict import TensorDict, TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
@@ -60,7 +77,7 @@ from torchrl_modip.data.loaders import (
     parse_minari_id,
 )
 from torchrl_modip.envs import make_gym_env
-from torchrl_modip.runtime import keep_freed_memory
+from torchrl_modip.runtime import RunStopped, StopSignals, keep_freed_memory
 
 USAGE = (
     "usage: python -m torchrl_modip.collect task=<task> dataset_id=<namespace/name-vN> "
@@ -167,19 +184,120 @@ def _check_dataset_id(dataset_id: str) -> None:
         )
 
 
-def _free_dataset_path(dataset_id: str, overwrite: bool) -> Path:
-    """The dataset's directory in the current Minari root, after deleting an old one when
-    ``overwrite`` (else an existing one is a DatasetError)."""
+def _check_free(dataset_id: str, overwrite: bool) -> Path:
+    """The dataset's directory in the current Minari root; an existing one is a DatasetError
+    unless ``overwrite`` (it is replaced only once the new recording is complete)."""
     path = minari.storage.get_dataset_path(dataset_id)
-    if path.exists():
-        if not overwrite:
-            raise DatasetError(
-                f"Minari dataset '{dataset_id}' ({path})",
-                "already exists",
-                fix="Pick another name or version, or pass overwrite=true to replace it.",
-            )
-        minari.delete_dataset(dataset_id)
+    if path.exists() and not overwrite:
+        raise DatasetError(
+            f"Minari dataset '{dataset_id}' ({path})",
+            "already exists",
+            fix="Pick another name or version, or pass overwrite=true to replace it.",
+        )
     return path
+
+
+_STAGING = ".collect-"  # hidden: Minari lists no hidden directory as a dataset or namespace
+_RENAME_EXCHANGE = 2  # renameat2 flag (linux/fs.h)
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap two directories (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
+    C library or filesystem has no such call."""
+    try:
+        renameat2 = ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).renameat2
+    except (OSError, AttributeError, TypeError):
+        return False
+    path, flags = ctypes.c_char_p, ctypes.c_uint
+    renameat2.argtypes = [ctypes.c_int, path, ctypes.c_int, path, flags]
+    if renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    code = ctypes.get_errno()
+    if code in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(code, os.strerror(code), str(b))
+
+
+def _swap_in(new: Path, final: Path) -> None:
+    """Put the recorded dataset directory ``new`` at ``final``; an old dataset there ends up
+    at ``new`` (deleted with the staging root)."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    if not final.exists():
+        os.rename(new, final)
+    elif not _exchange(new, final):  # two renames: the old one is moved aside for an instant
+        aside = new.with_name(new.name + ".old")
+        os.rename(final, aside)
+        os.rename(new, final)
+        os.rename(aside, new)
+
+
+def _remove_stale_staging(root: Path) -> None:
+    """Staging roots of collects that were killed (SIGKILL, a crash): their pid is gone."""
+    for path in root.glob(f"{_STAGING}*"):
+        pid = path.name.removeprefix(_STAGING).partition("-")[0]
+        if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+            shutil.rmtree(path, ignore_errors=True)
+
+
+def _check_stop(stop: StopSignals, dataset_id: str) -> None:
+    if stop.signum is not None:
+        name = signal.Signals(stop.signum).name
+        raise RunStopped(
+            f"collect: stopped by {name} while recording {dataset_id}; nothing was written "
+            "under that id (an old dataset there is unchanged)",
+            128 + stop.signum,
+        )
+
+
+@contextmanager
+def _staged(dataset_id: str, overwrite: bool) -> Iterator[StopSignals]:
+    """Record ``dataset_id`` into a staging root (Minari's root for the block), then move it
+    under its id in the current root; the staging root is always removed.
+
+    SIGTERM/SIGINT during the block set the yielded :class:`StopSignals` (a second signal acts
+    at once); the recording checks it (:func:`_check_stop`) and, stopped or not, the block's
+    end does, so a recording cut short never reaches its id."""
+    final = _check_free(dataset_id, overwrite)
+    root = minari.storage.get_dataset_path()
+    _remove_stale_staging(root)
+    staging = Path(tempfile.mkdtemp(prefix=f"{_STAGING}{os.getpid()}-", dir=root))
+    try:
+        with StopSignals() as stop, minari_root(staging):
+            yield stop
+            _check_stop(stop, dataset_id)
+        namespace = parse_minari_id(dataset_id)[0]
+        if namespace not in list_local_namespaces():
+            create_namespace(namespace)
+        _swap_in(staging / dataset_id, final)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _step_bytes(env: gym.Env) -> int:
+    """Bytes Minari stores per step: observation, action, reward and two flags."""
+    obs = gym.spaces.flatten_space(env.observation_space)
+    act = gym.spaces.flatten_space(env.action_space)
+    return obs.shape[0] * obs.dtype.itemsize + act.shape[0] * act.dtype.itemsize + 8 + 2
+
+
+def _check_room(directory: Path, needed: int, dataset_id: str) -> None:
+    """Refuse to write ``needed`` more bytes into ``directory`` when its filesystem (or the
+    process's file-size limit) has less room. Why before the write: h5py ends the process with
+    a segmentation fault when a write fails, so no error could be reported after it."""
+    room = shutil.disk_usage(directory).free
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY:
+        largest = max((p.stat().st_size for p in directory.rglob("*") if p.is_file()), default=0)
+        room = min(room, limit - largest)
+    if room < needed:
+        raise DatasetError(
+            f"Minari root {directory.parent}",
+            f"has room for {max(room, 0)} more bytes; recording {dataset_id} needs about "
+            f"{needed} more",
+            fix="Free space (or raise the file-size limit) or pass another root=; nothing was "
+            "written under that id.",
+        )
 
 
 def collect(
@@ -206,34 +324,39 @@ def collect(
     if action_noise < 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     with minari_root(root):
-        path = _free_dataset_path(dataset_id, overwrite)
+        path = _check_free(dataset_id, overwrite)
         env = make_gym_env(task)
         _check_action_space(env.action_space, task)
         act, start_episode = make_behaviour_policy(policy, env, task=task, seed=seed, device=device)
         act = with_action_noise(act, action_noise, seed)
-        collector = minari.DataCollector(env)
-        steps = 0
-        try:
-            for i in tqdm(range(episodes), desc=f"collect {task}", unit="episode"):
-                obs, _ = collector.reset(seed=seed + i)
-                start_episode()
-                done = False
-                while not done:
-                    obs, _, terminated, truncated, _ = collector.step(act(obs))
-                    done, steps = terminated or truncated, steps + 1
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # Minari nags about optional metadata
-                collector.create_dataset(
-                    dataset_id=dataset_id,
-                    algorithm_name=f"torchrl_modip.collect policy={policy} "
-                    f"action_noise={action_noise}",
-                    author="torchrl_modip",
-                    code_permalink="torchrl_modip/collect.py",
-                    description=f"{episodes} episodes of {task}, policy {policy}, "
-                    f"action noise std {action_noise}, seed {seed}",
-                )
-        finally:
-            collector.close()
+        # An episode is written when it ends: room for twice its steps, plus HDF5 overhead.
+        episode_bytes = 2 * _step_bytes(env) * (env.spec.max_episode_steps or 1000) + (1 << 16)
+        with _staged(dataset_id, overwrite) as stop:
+            collector = minari.DataCollector(env)  # its temporary files: in the staging root
+            staging = Path(collector.datasets_path)
+            try:
+                for i in tqdm(range(episodes), desc=f"collect {task}", unit="episode"):
+                    _check_room(staging, episode_bytes, dataset_id)
+                    obs, _ = collector.reset(seed=seed + i)
+                    start_episode()
+                    done = False
+                    while not done:
+                        obs, _, terminated, truncated, _ = collector.step(act(obs))
+                        done = terminated or truncated
+                        _check_stop(stop, dataset_id)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # Minari nags about optional metadata
+                    collector.create_dataset(
+                        dataset_id=dataset_id,
+                        algorithm_name=f"torchrl_modip.collect policy={policy} "
+                        f"action_noise={action_noise}",
+                        author="torchrl_modip",
+                        code_permalink="torchrl_modip/collect.py",
+                        description=f"{episodes} episodes of {task}, policy {policy}, "
+                        f"action noise std {action_noise}, seed {seed}",
+                    )
+            finally:
+                collector.close()
     print(_summary(task, dataset_id, path, root))
     return path
 
@@ -295,19 +418,22 @@ def collect_replay(
         )
     episodes = replay_episodes(transitions, env.observation_space.dtype)
     with minari_root(root):
-        path = _free_dataset_path(dataset_id, overwrite)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # Minari nags about optional metadata
-            minari.create_dataset_from_buffers(
-                dataset_id=dataset_id,
-                buffer=episodes,
-                env=env,
-                algorithm_name=f"torchrl_modip.behaviour SAC replay buffer (upto={upto})",
-                author="torchrl_modip",
-                code_permalink="torchrl_modip/collect.py",
-                description=f"replay buffer of {replay} up to {upto or 'its end'}: "
-                f"{len(episodes)} episodes, {len(transitions)} steps of {task}",
-            )
+        path = _check_free(dataset_id, overwrite)
+        with _staged(dataset_id, overwrite):
+            staging = minari.storage.get_dataset_path()
+            _check_room(staging, 2 * _step_bytes(env) * len(transitions) + (1 << 16), dataset_id)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # Minari nags about optional metadata
+                minari.create_dataset_from_buffers(
+                    dataset_id=dataset_id,
+                    buffer=episodes,
+                    env=env,
+                    algorithm_name=f"torchrl_modip.behaviour SAC replay buffer (upto={upto})",
+                    author="torchrl_modip",
+                    code_permalink="torchrl_modip/collect.py",
+                    description=f"replay buffer of {replay} up to {upto or 'its end'}: "
+                    f"{len(episodes)} episodes, {len(transitions)} steps of {task}",
+                )
     env.close()
     print(_summary(task, dataset_id, path, root))
     return path
@@ -358,7 +484,8 @@ def parse_args(argv: Sequence[str]) -> dict[str, object]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """CLI: exit 0 on success, 2 with one ``collect: error: ...`` line on a usage or data error."""
+    """CLI: exit 0 on success, 2 with one ``collect: error: ...`` line on a usage or data error,
+    1 on a failed write, 128 + the signal when stopped by SIGTERM/SIGINT (one line)."""
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(arg in ("-h", "--help", "help") for arg in argv):
         print(f"{USAGE}\n\n{__doc__}")
@@ -373,6 +500,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"collect: error: {err} (see --help)", file=sys.stderr)
         return 2
+    except RunStopped as stop:
+        print(stop, file=sys.stderr)
+        return stop.code
+    except OSError as err:  # a failed write (no space, no permission): nothing under the id
+        print(f"collect: error: {err}; nothing was written under that id", file=sys.stderr)
+        return 1
     return 0
 
 
