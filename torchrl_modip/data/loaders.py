@@ -39,6 +39,11 @@ from torchrl_modip.data.errors import DatasetError
 # sample in [-1, 1], so an unnormalised dataset would silently train on unreachable actions.
 ACTION_ATOL = 1e-6
 
+# Observations and rewards beyond this magnitude are refused: float32 arithmetic on them
+# overflows (the sum of their squares over a million elements, as a loss or a normaliser
+# takes it, is inf), so every update would be skipped as non-finite while the values look finite.
+MAX_MAGNITUDE = float(np.sqrt(np.finfo(np.float32).max / 1e6))  # about 1.8e16
+
 # Robomimic's low_dim observation keys, in the order the lift/can/square envs concatenate them.
 ROBOMIMIC_LOW_DIM_KEYS = ("object", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 
@@ -51,8 +56,9 @@ _EMPTY_FIX = "A dataset needs at least one step; re-create or re-download it."
 def _validate(
     source: str, fields: Mapping[str, np.ndarray], *, action_field: str | None = None
 ) -> None:
-    """Check per-step fields of one episode (or file): non-empty, equal lengths, finite values,
-    actions in [-1, 1]. Field names are the source's own (``"data/demo_3/actions"``)."""
+    """Check per-step fields of one episode (or file): non-empty, equal lengths, finite values
+    of a magnitude float32 arithmetic can take (:data:`MAX_MAGNITUDE`), actions in [-1, 1].
+    Field names are the source's own (``"data/demo_3/actions"``)."""
     ref_name, ref_len = None, None
     for name, array in fields.items():
         if len(array) == 0:
@@ -76,6 +82,16 @@ def _validate(
                     f"contains {kind} values (in {int(bad.sum())} row(s), first at row {row})",
                     field=name,
                     fix="Drop or repair those steps, or re-create the dataset.",
+                )
+            big = (np.abs(array) > MAX_MAGNITUDE).reshape(len(array), -1).any(axis=1)
+            if big.any():
+                raise DatasetError(
+                    source,
+                    f"has values of magnitude above {MAX_MAGNITUDE:.1e}, where float32 "
+                    f"arithmetic overflows (range [{array.min():.3g}, {array.max():.3g}], "
+                    f"{int(big.sum())} row(s), first at row {int(big.argmax())})",
+                    field=name,
+                    fix="Rescale the field or drop those steps, then re-create the dataset.",
                 )
     if action_field is not None:
         actions = fields[action_field]
