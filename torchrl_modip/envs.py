@@ -45,6 +45,17 @@ from torchrl.envs import (
     TransformedEnv,
 )
 from torchrl.envs.gym_like import BaseInfoDictReader
+from torchrl.envs.libs import utils as _torchrl_gym_utils
+
+# torchrl.envs.libs.utils keeps the ImportError of its `import gym` (not installed: gymnasium is
+# used) in IMPORT_ERROR, and that error's traceback keeps alive, until the interpreter exits,
+# every frame of the code that first imported the module (GymEnv does, building its first env),
+# locals included. A collector made in such a function then outlives it, and at exit TorchRL's
+# SharedMemWeightSyncScheme.__del__ puts "stop" on an mp.Queue, whose feeder thread cannot start
+# during finalization: the process never exits. Imported here, with the traceback dropped, no
+# caller's frame is kept.
+if _torchrl_gym_utils.IMPORT_ERROR is not None:
+    _torchrl_gym_utils.IMPORT_ERROR.with_traceback(None)
 
 __all__ = [
     "DatasetKind",
