@@ -241,6 +241,8 @@ def _remove_stale_staging(root: Path) -> None:
 
 
 def _check_stop(stop: StopSignals, dataset_id: str) -> None:
+    """After SIGTERM/SIGINT: stop (:class:`RunStopped`, 128 + signal; :func:`_staged` prints
+    its line, also when ``collect`` runs inside another command such as the trainer's)."""
     if stop.signum is not None:
         name = signal.Signals(stop.signum).name
         raise RunStopped(
@@ -270,6 +272,9 @@ def _staged(dataset_id: str, overwrite: bool) -> Iterator[StopSignals]:
         if namespace not in list_local_namespaces():
             create_namespace(namespace)
         _swap_in(staging / dataset_id, final)
+    except RunStopped as stopped:
+        print(stopped, file=sys.stderr)  # after the progress bar's last line
+        raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 
@@ -334,8 +339,9 @@ def collect(
         with _staged(dataset_id, overwrite) as stop:
             collector = minari.DataCollector(env)  # its temporary files: in the staging root
             staging = Path(collector.datasets_path)
+            bar = tqdm(range(episodes), desc=f"collect {task}", unit="episode")
             try:
-                for i in tqdm(range(episodes), desc=f"collect {task}", unit="episode"):
+                for i in bar:
                     _check_room(staging, episode_bytes, dataset_id)
                     obs, _ = collector.reset(seed=seed + i)
                     start_episode()
@@ -356,6 +362,7 @@ def collect(
                         f"action noise std {action_noise}, seed {seed}",
                     )
             finally:
+                bar.close()
                 collector.close()
     print(_summary(task, dataset_id, path, root))
     return path
@@ -500,8 +507,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, ImportError) as err:
         print(f"collect: error: {err} (see --help)", file=sys.stderr)
         return 2
-    except RunStopped as stop:
-        print(stop, file=sys.stderr)
+    except RunStopped as stop:  # its line is printed
         return stop.code
     except OSError as err:  # a failed write (no space, no permission): nothing under the id
         print(f"collect: error: {err}; nothing was written under that id", file=sys.stderr)

@@ -268,6 +268,24 @@ def make_logger(cfg: TrainConfig, run_dir: Path, state: dict | None = None) -> L
     return logger
 
 
+def close_logger(logger: Logger | None) -> None:
+    """Close ``logger``; a CSV file that cannot take its last bytes (a full disk) is closed
+    without them, so a stopped run ends on its own line, not on errors from a destructor."""
+    if logger is None:
+        return
+    if type(logger).__name__ == "CSVLogger":
+        files = logger.experiment.files
+        for file in files.values():
+            try:
+                file.close()
+            except OSError as err:
+                if err.errno not in NO_ROOM:
+                    raise
+        files.clear()
+    if hasattr(logger, "close"):
+        logger.close()
+
+
 def _rewrite_csv(logger: Logger, state: dict) -> None:
     """Resume: make every CSV file hold exactly the rows logged up to the checkpoint.
 

@@ -87,6 +87,7 @@ from torchrl_modip.training.outputs import (
     break_hard_links,
     check_writable,
     checkpoint_note,
+    close_logger,
     lock_run_dir,
     make_logger,
     plot_learning_curve,
@@ -282,8 +283,7 @@ class MODIPTrainer:
             raise
         finally:
             self._lock.release()
-            if self.logger is not None and hasattr(self.logger, "close"):
-                self.logger.close()
+            close_logger(self.logger)
 
     def save(self) -> Path:
         """Atomically write the run's full state to ``<run_dir>/checkpoints/last.pt``, the
