@@ -31,7 +31,9 @@ setup(
     ],
     entry_points={"console_scripts": ["torchrl-modip-train = torchrl_modip.train:main"]},
     extras_require={
-        "test": ["pytest>=8", "ruff>=0.6"],
+        # setuptools: test_train builds a wheel without build isolation, which needs the
+        # bdist_wheel of setuptools >= 70.1 (a fresh Python 3.11 venv comes with 65.5)
+        "test": ["pytest>=8", "ruff>=0.6", "setuptools>=70.1"],
         # TorchRL's TensorboardLogger, MLFlowLogger (SQLite store) and WandbLogger (offline ok)
         "loggers": ["tensorboard>=2.20,<3", "mlflow>=3.10,<4", "wandb>=0.31,<0.32"],
         # online.collector=ray: TorchRL's RayCollector (ray 2.61.0 measured with torch 2.13.0)

@@ -270,6 +270,7 @@ RAY = pytest.param(
     "ray",
     marks=[
         pytest.mark.slow,
+        pytest.mark.ray,
         pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="needs Ray"),
     ],
 )

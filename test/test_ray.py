@@ -17,7 +17,7 @@ from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.trainer import _make_collect_env
 
 ray = pytest.importorskip("ray")
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.ray]
 
 
 def first_param(module: torch.nn.Module) -> torch.Tensor:

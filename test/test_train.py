@@ -101,6 +101,22 @@ def test_sweep_one_run_directory_per_job(minari_root, tmp_path):
 
 
 # ------------------------------------------------------------------ the installed package
+def share_site_packages(python: Path) -> None:
+    """Let the venv of ``python`` import torch & co. from this interpreter's site directories,
+    after its own: a ``.pth`` file runs ``site.addsitedir`` on each (their own ``.pth`` files
+    included). Not ``system_site_packages=True``: that gives the *base* interpreter's packages,
+    which, when the tests run in a virtualenv, are not the ones installed."""
+    own = subprocess.run(
+        [python, "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    dirs = [p for p in sys.path if Path(p).name in ("site-packages", "dist-packages")]
+    lines = "".join(f"import site; site.addsitedir({d!r})\n" for d in dirs)
+    (Path(own) / "_running_interpreter.pth").write_text(lines)
+
+
 def test_installed_wheel_trains_from_another_directory(minari_root, tmp_path):
     """``pip install <wheel>`` (not editable) in a fresh venv: configs come from the package."""
     src = tmp_path / "src"  # a copy: building in the checkout would leave build/ behind
@@ -117,8 +133,9 @@ def test_installed_wheel_trains_from_another_directory(minari_root, tmp_path):
         timeout=300,
     )
     (wheel,) = wheels.glob("torchrl_modip-*.whl")
-    venv.create(env_dir, system_site_packages=True)  # torch & co. come from this interpreter
+    venv.create(env_dir)
     python = env_dir / "bin" / "python"
+    share_site_packages(python)
     subprocess.run(
         [python, "-m", "pip", "-q", "install", "--no-deps", "--ignore-installed", wheel],
         check=True,
