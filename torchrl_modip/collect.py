@@ -236,8 +236,18 @@ def _remove_stale_staging(root: Path) -> None:
     """Staging roots of collects that were killed (SIGKILL, a crash): their pid is gone."""
     for path in root.glob(f"{_STAGING}*"):
         pid = path.name.removeprefix(_STAGING).partition("-")[0]
-        if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+        if pid.isdigit() and not _alive(int(pid)):
             shutil.rmtree(path, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's
+        return True
+    return True
 
 
 def _check_stop(stop: StopSignals, dataset_id: str) -> None:
