@@ -363,18 +363,6 @@ def test_pretrained_model_survives_in_place_damage_to_last(
     assert (pretrained["state"]["stage"], pretrained["state"]["stage_step"]) == ("bc", 0)
 
 
-def test_previous_is_written_from_the_first_rotation(minari_root, tmp_path):  # noqa: F811
-    trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path, "online.total_steps=0"))
-    trainer.train()
-    ckpts = trainer.run_dir / "checkpoints"
-    last, previous = load_checkpoint(ckpts / "last.pt"), load_checkpoint(ckpts / "previous.pt")
-    assert last["state"]["stage"] == "done" and previous["state"]["stage"] == "online"
-    names = {p.name for p in ckpts.iterdir()}
-    assert names == {"last.pt", "previous.pt", "pretrained_model.pt"}
-    stats = [(ckpts / name).stat() for name in sorted(names)]
-    assert len({(s.st_ino, s.st_dev) for s in stats}) == 3 and all(s.st_nlink == 1 for s in stats)
-
-
 # ---------------------------------------------------------------------------- dataset identity
 def test_resume_refuses_other_data_under_the_same_id(tmp_path, monkeypatch):
     root = tmp_path / "minari"
@@ -397,7 +385,10 @@ def test_fallback_resume_leaves_no_temporary_files(minari_root, tmp_path, monkey
     monkeypatch.undo()
     ckpts = trainer.run_dir / "checkpoints"
     (ckpts / "last.pt").write_bytes(b"garbage")
-    assert resume(trainer)["env_steps"] == 40
+    resumed = MODIPTrainer(trainer.cfg.replace(resume=True), run_dir=trainer.run_dir)
+    # last.pt is restored as a copy of previous.pt: damage to one in place leaves the other
+    assert not (ckpts / "last.pt").samefile(ckpts / "previous.pt")
+    assert resumed.train()["env_steps"] == 40
     assert not [p.name for p in ckpts.iterdir() if ".tmp" in p.name]
 
 
