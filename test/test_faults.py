@@ -463,6 +463,15 @@ def test_interrupted_overwrite_keeps_the_old_dataset(tmp_path):
         assert sorted(p.name for p in root.iterdir()) == ["test"]  # no staging left behind
 
 
+def test_staging_of_a_killed_collect_is_removed(tmp_path):
+    root = tmp_path / "minari"
+    stale = root / ".collect-999999999-x" / "tmpabc"  # no such pid (above Linux's pid_max)
+    stale.mkdir(parents=True)
+    (stale / "main_data.hdf5").write_bytes(b"half a recording")
+    collect("hopper", "test/hopper/a-v0", 1, root=root)
+    assert sorted(p.name for p in root.iterdir()) == ["test"]
+
+
 def test_collect_into_a_full_root_is_one_line(tmp_path):
     root = tmp_path / "minari"
     cmd = [sys.executable, "-c", FILE_SIZE_LIMIT.format(module="collect"), "300000"]
