@@ -148,7 +148,7 @@ def break_hard_links(run_dir: Path) -> int:
     for path in sorted(run_dir.rglob("*")):
         if path.is_symlink() or not path.is_file() or path.stat().st_nlink < 2:
             continue
-        tmp = path.with_name(f".{path.name}.unlink-{os.getpid()}")
+        tmp = path.with_name(f".{path.name}.copy-{os.getpid()}")
         shutil.copy2(path, tmp)
         os.replace(tmp, path)
         copied += 1
