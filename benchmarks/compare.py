@@ -17,7 +17,8 @@ read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_epis
 (default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
 those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir``,
 ``results_dir``, ``dataset_fingerprint``, ``mode`` (``run``, ``report`` or ``reread``),
-``reread_episodes`` and ``reread_seed``.
+``reread_episodes``, ``reread_seed`` and ``reread_num_envs`` (``torchrl_modip.evaluate``'s
+``num_envs``; default: the run's).
 
 A grid longer than one machine's life: with ``results_dir`` each finished run's results are
 copied there (a few kB, to commit), stamped with the fingerprint of the data it was made on
@@ -57,7 +58,7 @@ status: 0 when every run finished, 1 when some did not (the table then says whic
 missing), 2 on a bad argument.
 
 ``mode=reread``: ten evaluation episodes per point swing too widely to rank methods on a
-sparse task (README, "Scripted Lift"), so each finished run's final checkpoint is read again
+sparse task (docs/results.md), so each finished run's final checkpoint is read again
 over ``reread_episodes`` episodes on reset seeds ``reread_seed + i`` that no run saw, the same
 for every run, in each of its method's modes (``torchrl_modip.evaluate``; the BC policy of
 ``modip`` and ``prior_mlp`` runs too). Each read-out is kept beside the run and in
@@ -152,19 +153,20 @@ class GridConfig:
     last_evals: int = 2
     max_episode_steps: int | None = None
     # MODIP and the MLP prior: the quick sizes, 20k model updates (on hopper the critic ranks the
-    # data's states after 20k, not after the preset's 3k; docs/evidence.md "Hopper-medium, the
-    # first dataset"), competent data.
+    # data's states after 20k, not after the preset's 3k; docs/history.md "2.1 After
+    # pretraining"), competent data.
     modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
     rlpd: tuple[str, ...] = ("utd=5",)
     grid_dir: str = "runs/compare"
     # A folder to commit: each finished run's results.json (a few kB) stamped with the data's
-    # fingerprint, so a grid too long for one machine is finished on others (README).
+    # fingerprint, so a grid too long for one machine is finished on others (docs/results.md).
     results_dir: str | None = None
     dataset_fingerprint: str | None = None  # refuse other data than the grid's results were on
     mode: str = "run"
     # mode=reread: episodes per final checkpoint and mode, on reset seeds no run evaluates
     reread_episodes: int = 50
     reread_seed: int = 50_000
+    reread_num_envs: int | None = None
 
     def check(self) -> None:
         unknown = [m for m in self.methods if m not in METHODS]
@@ -327,7 +329,8 @@ def grid_fingerprint(cfg: GridConfig) -> str:
     if other:
         raise ValueError(
             f"{cfg.dataset} has fingerprint {found}, but {other} name other data: results on "
-            "other data are not these results. Remake the dataset with the README's commands "
+            "other data are not these results. Remake the dataset with the commands of "
+            "docs/results.md "
             "(the grid file names them) or give the grid another results_dir"
         )
     return found
@@ -429,7 +432,11 @@ def reread_grid(cfg: GridConfig) -> list[str]:
                 name = f"{method}-s{seed} {mode}"
                 print(f"compare: re-reading {name} over {cfg.reread_episodes} episodes", flush=True)
                 summary = evaluate(
-                    str(checkpoint), episodes=cfg.reread_episodes, mode=mode, seed=cfg.reread_seed
+                    str(checkpoint),
+                    episodes=cfg.reread_episodes,
+                    mode=mode,
+                    seed=cfg.reread_seed,
+                    num_envs=cfg.reread_num_envs,
                 )
                 kept = {**summary, "reread": cfg.reread_settings}
                 kept["dataset_fingerprint"] = fingerprint
@@ -446,7 +453,8 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 def collect_rows(cfg: GridConfig) -> tuple[dict, dict, list[str]]:
     """``(rows, curves, missing)`` over the finished runs: per label the final metric of each
     seed, the mean of its last ``last_evals`` online evaluations (one evaluation of 10 episodes
-    swings widely: README, "What the DP-alone number measures") and the wall time; per label
+    swings widely: docs/history.md, "3.4 What one checkpoint's DP-alone number measures") and
+    the wall time; per label
     ``{env_steps: [metric per seed]}``; ``missing`` names unfinished runs."""
     finals: dict[str, list[float]] = {}
     lasts: dict[str, list[float]] = {}

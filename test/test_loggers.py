@@ -1,4 +1,4 @@
-"""TorchRL's TensorBoard, MLflow and W&B (offline) loggers used for real (issue 12.1): a short
+"""TorchRL's TensorBoard, MLflow and W&B (offline) loggers used for real: a short
 run stopped by SIGTERM and resumed logs each step once, read back with each library's own
 reader. Needs ``pip install -e ".[loggers]"``."""
 
@@ -10,7 +10,6 @@ from pathlib import Path
 
 import pytest
 from test_faults import resume, stopped_run
-from test_training import minari_root  # noqa: F401 (fixture)
 
 STEPS = [20, 40]  # train/* of the tiny run: online.log_every=20, 40 online steps, stopped at 20
 

@@ -135,7 +135,7 @@ class PolicyConfig:
     emb_dim: int = _default(DiffusionChunkPolicy, "emb_dim")  # [D] diffusion step embedding
     mlp_dim: int = _default(GaussianChunkPolicy, "mlp_dim")  # [ours] TD-MPC2's MLP width
     nll_beta: float = _default(GaussianChunkPolicy, "nll_beta")  # [ours] its BC loss's β-NLL
-    ema_decay: float = 0.0  # [ours] 0: act with the trained DP; else its EMA (from BC, issue 10)
+    ema_decay: float = 0.0  # [ours] 0: the trained DP acts; else its EMA (docs/design.md)
 
 
 @dataclass(frozen=True)
@@ -155,6 +155,9 @@ class PlannerConfig:
     num_elites: int = _default(DPGuidedMPPIPlanner, "num_elites")  # [D]
     iterations: int = _default(DPGuidedMPPIPlanner, "iterations")  # [D]
     temperature: float = _default(DPGuidedMPPIPlanner, "temperature")  # [D]
+    score_norm: bool = _default(DPGuidedMPPIPlanner, "score_norm")  # [ours] scale-free weights
+    pessimism: float | None = _default(DPGuidedMPPIPlanner, "pessimism")  # [ours] None: min V
+    prior_fallback: float | None = _default(DPGuidedMPPIPlanner, "prior_fallback")  # [ours]
     min_std: float = _default(DPGuidedMPPIPlanner, "min_std")  # [TD-MPC2] std clamp
     max_std: float = _default(DPGuidedMPPIPlanner, "max_std")  # [TD-MPC2]
     terminal: Literal["value", "q", "none"] = _default(DPGuidedMPPIPlanner, "terminal")
@@ -190,6 +193,7 @@ class LossConfig:
     rho_means: Literal["kept", "reduced"] = _default(MODIPLoss, "rho_means")  # [AFU]
     indicator_vs: Literal["target", "q"] = _default(MODIPLoss, "indicator_vs")  # [AFU]
     tau: float = 0.01  # [TD-MPC2] (the paper gives none)
+    td_steps: int = _default(MODIPLoss, "td_steps")  # [D] Eq. (9); n > 1: n-step targets [ours]
     policy_coupled_targets: bool = _default(MODIPLoss, "policy_coupled")
 
 
@@ -213,7 +217,7 @@ class OptimConfig:
     grad_clip: float = 10.0  # [D]
     sampler: Literal["episode", "transition"] = "episode"  # [TD-MPC2]
     precision: Literal["auto", "float32", "bfloat16"] = "auto"
-    policy_step: Literal["first", "any"] = "any"  # [ours] first: before 2026-12-23
+    policy_step: Literal["first", "any"] = "any"  # [ours] first: a slice's first step only
     max_nonfinite: int = 10  # [ours] consecutive non-finite (skipped) updates before a stop
 
 
@@ -267,7 +271,7 @@ class OnlineConfig:
     """
 
     total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
-    frames_per_batch: int = 10  # [ours] env steps per collector batch, then its updates (README)
+    frames_per_batch: int = 10  # [ours] env steps per batch, then its updates
     num_envs: int = 1  # [ours]
     collector: Literal["sync", "async", "ray"] = "sync"
     ray_address: str | None = None
@@ -286,6 +290,9 @@ class EvalConfig:
     every: int = 50_000  # [ours] env steps between evaluations
     episodes: int | None = None
     modes: tuple[str, ...] = ("policy", "planner")
+    # envs whose episodes run together, one policy call per step on their stack; None: all of
+    # an evaluation's episodes (up to evaluation.MAX_EVAL_ENVS); 1: one after another
+    num_envs: int | None = None  # [ours]
 
 
 # Settings added with a new default, and the value a run saved before them had: the DP read the
@@ -503,6 +510,9 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("loss.rollout_coef", lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"),
     ("loss.rho", lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]"),
     ("loss.tau", lambda v: 0.0 < v <= 1.0, "must be in (0, 1]"),
+    ("loss.td_steps", lambda v: v >= 1, "must be >= 1"),
+    ("planner.pessimism", lambda v: v is None or v >= 0, "must be >= 0 (or null)"),
+    ("planner.prior_fallback", lambda v: v is None or v >= 0, "must be >= 0 (or null)"),
     ("optim.lr", lambda v: v > 0, _POSITIVE),
     ("optim.batch_size", lambda v: v > 0, _POSITIVE),
     ("optim.grad_clip", lambda v: v > 0, _POSITIVE),
@@ -520,6 +530,7 @@ _RANGES: list[tuple[str, Any, str]] = [
     ("online.online_capacity", lambda v: v > 0, _POSITIVE),
     ("eval.every", lambda v: v > 0, _POSITIVE),
     ("eval.episodes", lambda v: v is None or v > 0, _POSITIVE),
+    ("eval.num_envs", lambda v: v is None or v > 0, _POSITIVE),
     ("eval.modes", lambda v: set(v) <= {"policy", "planner"}, "may only hold policy, planner"),
     ("offline.log_every", lambda v: v > 0, _POSITIVE),
     ("offline.checkpoint_every", lambda v: v > 0, _POSITIVE),
