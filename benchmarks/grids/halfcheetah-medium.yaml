@@ -11,3 +11,5 @@ dataset_fingerprint: 69414032ba1dfe00
 # The kept results were made before optim.policy_step=any became the default (the DP then
 # trained on the first step of each slice): pinned so that the grid finishes as it began.
 modip: [preset=quick, recipe=competent, offline.model_steps=20000, optim.policy_step=first]
+# the kept re-reads ran their episodes one after another (evaluate num_envs=1)
+reread_num_envs: 1

@@ -19,3 +19,5 @@ eval_every: 2500
 modip: [preset=quick, recipe=competent, optim.policy_step=first]
 # RLPD's 5k random warm-up would be the whole budget; 1k leaves it 4k steps of its own policy.
 rlpd: [utd=5, warmup=1000]
+# the kept re-reads ran their episodes one after another (evaluate num_envs=1)
+reread_num_envs: 1

@@ -15,3 +15,5 @@ total_steps: 5000
 eval_every: 2500
 modip: [preset=quick, recipe=competent]
 rlpd: [utd=5, warmup=1000]
+# the kept re-reads ran their episodes one after another (evaluate num_envs=1)
+reread_num_envs: 1
