@@ -8,6 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from torchrl_modip.runtime import RunStopped, StopSignals
+from torchrl_modip.training.outputs import checkpoint_note
 
 
 class RunGuard:
@@ -47,7 +48,7 @@ class RunGuard:
         if self._nonfinite_streak >= limit:
             raise RunStopped(
                 f"error: {limit} consecutive updates had a non-finite loss or gradient "
-                f"(optim.max_nonfinite={limit}), all skipped; stopped without saving, "
-                f"{self.checkpoint} is from before the divergence",
+                f"(optim.max_nonfinite={limit}), all skipped; stopped without saving: "
+                + checkpoint_note(self.checkpoint, "is from before the divergence"),
                 1,
             )

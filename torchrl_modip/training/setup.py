@@ -16,7 +16,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, RewardSum, Transform
 
-from torchrl_modip.data import OfflineOnlineBuffer, check_dataset_matches_env
+from torchrl_modip.data import OfflineOnlineBuffer, check_dataset_matches_env, dataset_fingerprint
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training.agent import MODIPAgent
@@ -29,7 +29,12 @@ from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig, key_within
 from torchrl_modip.training.evaluation import EvalEnvs
 from torchrl_modip.training.factories import Factories
-from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT, PREVIOUS_CHECKPOINT
+from torchrl_modip.training.outputs import (
+    CHECKPOINT,
+    PRETRAINED_CHECKPOINT,
+    PREVIOUS_CHECKPOINT,
+    break_hard_links,
+)
 from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 from torchrl_modip.training.update import MODIPUpdate
 
@@ -63,6 +68,7 @@ def open_checkpoint(cfg: TrainConfig, run_dir: Path) -> dict | None:
     """The checkpoint a run starts from: ``run_dir``'s ``last.pt`` (or ``previous.pt``) with
     ``cfg.resume``, the checked ``cfg.init_from``, else ``None`` (a fresh run)."""
     if cfg.resume:
+        break_hard_links(run_dir)  # a copied run writes into its own files
         ckpt, note = load_checkpoint_or_previous(
             run_dir / CHECKPOINT, run_dir / PREVIOUS_CHECKPOINT
         )
@@ -87,6 +93,7 @@ class Parts(NamedTuple):
     eval_env: EnvBase
     eval_envs: EvalEnvs
     eval_planner: DPGuidedMPPIPlanner
+    dataset_fingerprint: str  # of the offline data, stored with each checkpoint
 
 
 def make_parts(
@@ -98,6 +105,7 @@ def make_parts(
     eval_env = factories.make_eval_env(cfg)
     offline = load_task_dataset(cfg.task) if dataset is None else dataset
     check_dataset_matches_env(offline, eval_env, name=cfg.task.dataset)
+    fingerprint = dataset_fingerprint(offline)
     obs_dim = eval_env.observation_spec["observation"].shape[-1]
     action_dim = eval_env.action_spec.shape[-1]
     agent = factories.make_agent(cfg, obs_dim, action_dim)
@@ -110,7 +118,7 @@ def make_parts(
         cfg.eval.num_envs,
         first=eval_env,
     )
-    return Parts(agent, buffer, eval_env, eval_envs, eval_planner)
+    return Parts(agent, buffer, eval_env, eval_envs, eval_planner, fingerprint)
 
 
 def make_update(

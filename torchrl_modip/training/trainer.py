@@ -35,8 +35,11 @@ online after the current batch's updates and bookkeeping (a stop mid-batch would
 batch's log line and evaluation undone);
 an unusable ``last.pt`` is replaced by ``previous.pt`` on resume; an unwritable run directory
 is refused before any work, a failed checkpoint write stops the run with the previous
-checkpoint intact; updates with a non-finite loss or gradient are skipped and counted, and
+checkpoint intact, as does a full disk at any other write (logs, results); updates with a
+non-finite loss or gradient are skipped, counted (a warning line, ``results.json``), and
 ``optim.max_nonfinite`` of them in a row stop the run without overwriting the last checkpoint.
+One process at a time runs a run directory (a lock, refused by name), and a resume refuses
+a dataset whose fingerprint differs from the one its checkpoint was trained on.
 """
 
 from __future__ import annotations
@@ -54,7 +57,8 @@ from tqdm import tqdm
 from torchrl_modip.runtime import RunStopped
 from torchrl_modip.training.checkpoint import (
     CHECKPOINT_VERSION,
-    keep_copy,
+    check_same_dataset,
+    copy_file,
     rng_state,
     save_checkpoint,
     set_rng_state,
@@ -70,12 +74,17 @@ from torchrl_modip.training.outputs import (
     PRETRAINED_CHECKPOINT,
     PREVIOUS_CHECKPOINT,
     check_writable,
+    checkpoint_note,
+    close_logger,
+    lock_run_dir,
     log_scalars,
     make_logger,
     mean_metrics,
     plot_learning_curve,
     resolve_run_dir,
     run_results,
+    stop_on_full_disk,
+    warn_skipped,
     write_config,
     write_results,
 )
@@ -121,11 +130,17 @@ class MODIPTrainer:
         self.cfg = cfg
         self.run_dir = Path(run_dir) if run_dir is not None else resolve_run_dir(cfg)
         check_writable(self.run_dir)  # before any work, not at the first checkpoint
+        self._lock = lock_run_dir(self.run_dir)  # held until train() returns or raises
         ckpt = open_checkpoint(cfg, self.run_dir)
         self.device = torch.device(cfg.device)
         seed_everything(cfg.seed)
         parts = make_parts(cfg, factories or Factories(), dataset)
-        self.agent, self.buffer, self.eval_env, self.eval_envs, self.eval_planner = parts
+        self.agent, self.buffer, self.eval_env, self.eval_envs, self.eval_planner = parts[:5]
+        self.dataset_fingerprint = parts.dataset_fingerprint
+        if cfg.resume:  # a resume refuses other data than its checkpoint was trained on
+            check_same_dataset(
+                ckpt, self.dataset_fingerprint, cfg.task.dataset, self.run_dir / CHECKPOINT
+            )
         self.state = TrainState(stage="model" if cfg.offline.pretrain else "bc")
         if ckpt is not None:
             self._load(ckpt)
@@ -151,24 +166,26 @@ class MODIPTrainer:
             "online": self._online,
         }
         try:
-            with self._guard:
+            with self._guard, stop_on_full_disk(self.run_dir / CHECKPOINT):
                 while self.state.stage != "done":
+                    skipped = self.state.skipped_updates
                     stages[self.state.stage]()
+                    warn_skipped(self.state.stage, self.state.skipped_updates - skipped)
                     self.timer.add("total_s", time.perf_counter() - start)
                     start = time.perf_counter()
                     self.state.stage = STAGES[STAGES.index(self.state.stage) + 1]
                     self.state.stage_step = 0
                     self.save()
                     if self.state.stage == "bc":  # the model stage's end, for init_from
-                        keep_copy(self.run_dir / CHECKPOINT, self.run_dir / PRETRAINED_CHECKPOINT)
+                        copy_file(self.run_dir / CHECKPOINT, self.run_dir / PRETRAINED_CHECKPOINT)
                     self._stop_if_signalled(saved=True)
             return self._finish()
         except RunStopped as stop:
             print(stop, file=sys.stderr)
             raise
         finally:
-            if self.logger is not None and hasattr(self.logger, "close"):
-                self.logger.close()
+            self._lock.release()
+            close_logger(self.logger)
 
     def save(self) -> Path:
         """Atomically write the run's full state to ``<run_dir>/checkpoints/last.pt``, the
@@ -183,6 +200,7 @@ class MODIPTrainer:
             "state": dataclasses.asdict(self.state),
             "buffer": self.buffer.state_dict(),  # online part; the offline part is reloaded
             "rng": rng_state(),
+            "dataset_fingerprint": self.dataset_fingerprint,  # resume refuses other data
             "logger": None if self.logger is None else self.logger.state_dict(),
         }
         path = self.run_dir / CHECKPOINT
@@ -190,8 +208,8 @@ class MODIPTrainer:
             return save_checkpoint(state, path, previous=self.run_dir / PREVIOUS_CHECKPOINT)
         except OSError as err:
             raise RunStopped(
-                f"error: cannot write checkpoint {path} ({err.strerror or err}); the previous "
-                "checkpoint is intact: free space or fix permissions, then resume=true",
+                f"error: cannot write checkpoint {path} ({err.strerror or err}); "
+                f"{checkpoint_note(path)}: free space or fix permissions, then resume=true",
                 1,
             ) from err
 
@@ -390,8 +408,11 @@ class MODIPTrainer:
     # ------------------------------------------------------------------ plumbing
     def _finish(self) -> dict:
         results = run_results(self.cfg, self.state, self.run_dir)
-        write_results(self.run_dir, results)
-        plot_learning_curve(self.run_dir, self.state.history, self.state.bc_eval, results["metric"])
+        with stop_on_full_disk(self.run_dir / CHECKPOINT):
+            write_results(self.run_dir, results)
+            plot_learning_curve(
+                self.run_dir, self.state.history, self.state.bc_eval, results["metric"]
+            )
         return results
 
     def _load(self, ckpt: dict) -> None:
