@@ -80,7 +80,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from torchrl_modip.baselines.rlpd import default_task
+from torchrl_modip.baselines.online import default_task
 from torchrl_modip.data import dataset_fingerprint
 from torchrl_modip.training.config import TaskConfig
 from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT, write_json

@@ -76,7 +76,9 @@ def test_layer_norm_critic_ensemble_and_checkpoint_round_trip(tmp_path):
     torch.manual_seed(0)
     config = SACConfig(hidden=(16, 16), layer_norm=True, num_qvalue_nets=5, batch_size=8)
     agent = SACAgent(2, 1, config)
-    assert sum(isinstance(m, torch.nn.LayerNorm) for m in agent.actor.modules()) == 2
+    # LayerNorm in the critics only (RLPD's): the actor stays a plain MLP
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in agent.actor.modules())
+    assert sum(isinstance(m, torch.nn.LayerNorm) for m in agent.loss.qvalue_network.modules()) == 2
     weights = agent.loss.qvalue_network_params["module", "0", "weight"]
     assert weights.shape == (5, 16, 3) and (weights[0] != weights[1]).any()
     agent.update(_bandit(8))

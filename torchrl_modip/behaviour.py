@@ -42,15 +42,12 @@ line, exit code 128 + the signal: ``runtime.RunStopped``), so ``resume=true`` lo
 
 from __future__ import annotations
 
-import csv
-import random
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
@@ -58,6 +55,16 @@ from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
 from torchrl_modip.baselines import TRANSITION_KEYS, SACAgent, SACConfig, make_replay_buffer
+from torchrl_modip.baselines.online import (
+    EVAL_SEED_OFFSET,
+    FRAMES_PER_BATCH,
+    Interval,
+    check_steps,
+    mark_interrupted,
+    read_log,
+    seed_everything,
+    write_log,
+)
 from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.envs import make_env, task_info
 from torchrl_modip.runtime import RunStopped, StopSignals
@@ -75,8 +82,6 @@ USAGE = (
     "[eval_episodes=10] [warmup=10000] [hidden=[256,256]] [batch_size=256] [resume=false] "
     "[threads=1]"
 )
-FRAMES_PER_BATCH = 10  # env steps per collector batch, then as many updates (UTD 1)
-EVAL_SEED_OFFSET = 10_000  # evaluation episodes never share reset seeds with training ones
 LOG_FIELDS = (
     "env_steps",
     "updates",
@@ -135,63 +140,6 @@ def replay_transitions(last: str | Path, snapshot: str | Path | None = None) -> 
     return replay[:count]
 
 
-def _read_log(path: Path, env_steps: int) -> list[dict]:
-    if not path.is_file():
-        return []
-    with open(path, newline="") as f:
-        return [row for row in csv.DictReader(f) if int(row["env_steps"]) <= env_steps]
-
-
-def _write_log(path: Path, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=LOG_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-
-
-def _append_log(path: Path, row: dict) -> None:
-    if not path.is_file():
-        _write_log(path, [])
-    with open(path, "a", newline="") as f:
-        csv.DictWriter(f, fieldnames=LOG_FIELDS).writerow(row)
-
-
-def _seed_everything(seed: int) -> None:
-    torch.manual_seed(seed)
-    np.random.seed(seed)
-    random.seed(seed)
-
-
-class _Interval:
-    """Losses and training-episode returns accumulated between two log rows."""
-
-    def __init__(self):
-        self.losses: TensorDictBase | None = None
-        self.updates = 0
-        self.returns: list[float] = []
-        self.episode_return = 0.0
-
-    def add_update(self, losses: TensorDictBase) -> None:
-        self.losses = losses if self.losses is None else self.losses + losses
-        self.updates += 1
-
-    def add_steps(self, batch: TensorDictBase) -> None:
-        rewards = batch["next", "reward"].reshape(-1).tolist()
-        for reward, done in zip(rewards, batch["next", "done"].reshape(-1).tolist()):
-            self.episode_return += reward
-            if done:
-                self.returns.append(self.episode_return)
-                self.episode_return = 0.0
-
-    def row(self) -> dict:
-        """The losses and training-return part of a log row; starts the next interval."""
-        means = {} if self.losses is None else (self.losses / self.updates).to_dict()
-        row = {k: float(v) for k, v in means.items()}
-        row["train_return_mean"] = float(np.mean(self.returns)) if self.returns else ""
-        self.losses, self.updates, self.returns = None, 0, []
-        return row
-
-
 def train_behaviour(
     task: str,
     run_dir: str | Path,
@@ -216,9 +164,7 @@ def train_behaviour(
     info = task_info(task)
     if info.sparse:
         raise ValueError(f"task {task} is sparse; behaviour policies are trained on dense tasks")
-    for name, value in (("total_steps", total_steps), ("eval_every", eval_every)):
-        if value < 1 or value % FRAMES_PER_BATCH:
-            raise ValueError(f"{name} must be a positive multiple of {FRAMES_PER_BATCH}")
+    check_steps(total_steps=total_steps, eval_every=eval_every)
     run_dir = Path(run_dir)
     last, log = run_dir / "last.pt", run_dir / "log.csv"
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -231,9 +177,9 @@ def train_behaviour(
             raise ValueError(f"{last} is a run of task {state['task']}, not {task}")
         seed, agent = state["seed"], SACAgent.from_state_dict(state["agent"])
         counters = Counters(**state["counters"])
-        _write_log(log, _read_log(log, counters.env_steps))
+        write_log(log, read_log(log, counters.env_steps), LOG_FIELDS)
     else:
-        _seed_everything(seed)
+        seed_everything(seed)
         probe = make_env(task)
         obs_dim = probe.observation_spec["observation"].shape[-1]
         agent = SACAgent(obs_dim, probe.action_spec.shape[-1], sac or SACConfig())
@@ -244,12 +190,7 @@ def train_behaviour(
 
     buffer = make_replay_buffer(total_steps, agent.config.batch_size)
     if state is not None and len(state["replay"]):
-        replay = state["replay"]
-        done = replay["next", "done"]
-        if not done[-1].item():  # the interrupted episode ends here
-            replay["next", "truncated"][-1] = True
-            done[-1] = True
-        buffer.extend(replay)
+        buffer.extend(mark_interrupted(state["replay"]))
     env = make_env(task, seed=seed + counters.env_steps)
     eval_env = make_env(task)
     if state is not None:
@@ -263,7 +204,7 @@ def train_behaviour(
         init_random_frames=remaining_warmup if remaining_warmup > 0 else None,
         auto_register_policy_transforms=False,  # an MLP policy needs no env transform
     )
-    interval, result = _Interval(), None
+    interval, result = Interval(), None
     start = time.perf_counter()
     last_row = (counters.env_steps, counters.wall_time_s)
 
@@ -286,19 +227,17 @@ def train_behaviour(
         if counters.wall_time_s > last_row[1]:
             steps_per_s = (counters.env_steps - last_row[0]) / (counters.wall_time_s - last_row[1])
         last_row = (counters.env_steps, counters.wall_time_s)
-        _append_log(
-            log,
-            {
-                "env_steps": counters.env_steps,
-                "updates": counters.updates,
-                "wall_time_s": round(counters.wall_time_s, 1),
-                "steps_per_s": round(steps_per_s, 2),
-                "eval_return_mean": result.return_mean,
-                "eval_return_min": min(result.returns),
-                "eval_return_max": max(result.returns),
-                **interval.row(),
-            },
-        )
+        row = {
+            "env_steps": counters.env_steps,
+            "updates": counters.updates,
+            "wall_time_s": round(counters.wall_time_s, 1),
+            "steps_per_s": round(steps_per_s, 2),
+            "eval_return_mean": result.return_mean,
+            "eval_return_min": min(result.returns),
+            "eval_return_max": max(result.returns),
+            **interval.row(),
+        }
+        write_log(log, [row], LOG_FIELDS, append=True)
         _save(run_dir, task, seed, agent, counters, thresholds, result, buffer)
         bar.set_postfix(eval=f"{result.return_mean:.0f}")
         return result

@@ -7,9 +7,9 @@ Why each part is what it is:
   ``ExplorationType.DETERMINISTIC`` gives ``tanh(loc)`` (evaluation, dataset recording).
   Actions are in [-1, 1], the library's convention. The scale is ``biased_softplus_1.0`` with a
   floor of 0.1, as in TorchRL's ``sota-implementations/sac``.
-- The critics are ``ValueOperator``s on ``(observation, action)``. ``layer_norm`` and
-  ``num_qvalue_nets`` are there for RLPD (LayerNorm critics, an ensemble); plain SAC uses
-  ``False`` and 2.
+- The critics are ``ValueOperator``s on ``(observation, action)``. ``layer_norm`` (critics
+  only), ``critic_hidden`` and ``num_qvalue_nets`` are there for RLPD (LayerNorm critics, deeper
+  on sparse tasks, an ensemble); plain SAC uses ``False``, ``hidden`` and 2.
 - ``SACLoss`` (SAC v2: no separate V network, min over the Q nets in the target, automatic
   entropy with target ``-action_dim``, MSE critic loss as in the SAC paper) with target Q nets
   moved by ``SoftUpdate``. Terminations stop the bootstrap, truncations do not (TED keys).
@@ -40,6 +40,8 @@ TRANSITION_KEYS = (
     ("next", "truncated"),
     ("next", "done"),
 )
+# What SACAgent.update returns (and the log columns of the learners built on it).
+SAC_LOSS_NAMES = ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy")
 
 
 @dataclass(frozen=True)
@@ -47,13 +49,20 @@ class SACConfig:
     """SAC hyper-parameters (defaults: the SAC paper's, see the module docstring)."""
 
     hidden: tuple[int, ...] = (256, 256)
-    layer_norm: bool = False
+    layer_norm: bool = False  # the critics' (RLPD's LayerNorm critics); the actor has none
+    critic_hidden: tuple[int, ...] | None = None  # None: ``hidden``
     num_qvalue_nets: int = 2
     lr: float = 3e-4
     batch_size: int = 256
     gamma: float = 0.99
     tau: float = 0.005
     alpha_init: float = 1.0
+
+    @classmethod
+    def from_dict(cls, values: dict):
+        """The config of ``asdict(config)`` (a checkpoint's): lists back to tuples."""
+        tuples = {k: tuple(v) for k, v in values.items() if k.endswith("hidden") and v}
+        return cls(**{**values, **tuples})
 
 
 def _mlp(in_features: int, out_features: int, hidden: tuple[int, ...], layer_norm: bool) -> MLP:
@@ -130,7 +139,7 @@ def make_loss(
     return loss
 
 
-def make_replay_buffer(capacity: int, batch_size: int) -> TensorDictReplayBuffer:
+def make_replay_buffer(capacity: int, batch_size: int | None) -> TensorDictReplayBuffer:
     """Uniform replay over ``capacity`` transitions kept in memory (``LazyTensorStorage``)."""
     return TensorDictReplayBuffer(
         storage=LazyTensorStorage(capacity),
@@ -145,28 +154,51 @@ class SACAgent:
     ``actor`` is the acting policy (a ``Collector`` can take it as is: the loss trains these
     same parameters). ``update(batch)`` is one gradient step on each of actor, critics and
     temperature followed by the target update; it takes any TED batch, so an RLPD learner can
-    feed it mixed offline/online samples.
+    feed it mixed offline/online samples. Subclasses (RLPD) change the loss
+    (:meth:`build_loss`), the config class and the update; ``sparse`` is kept for them.
     """
 
-    def __init__(self, obs_dim: int, action_dim: int, config: SACConfig = SACConfig()):
+    config_class: type = SACConfig
+    fused_adam = False
+
+    def __init__(
+        self, obs_dim: int, action_dim: int, config: SACConfig | None = None, *, sparse=False
+    ):
+        config = self.config_class() if config is None else config
         self.obs_dim, self.action_dim, self.config = obs_dim, action_dim, config
-        net = {"hidden": tuple(config.hidden), "layer_norm": config.layer_norm}
-        self.actor = make_actor(obs_dim, action_dim, **net)
-        self.loss = make_loss(
-            self.actor,
-            make_qvalue(obs_dim, action_dim, **net),
-            action_dim,
-            num_qvalue_nets=config.num_qvalue_nets,
-            gamma=config.gamma,
-            alpha_init=config.alpha_init,
+        self.sparse = sparse
+        self.actor = make_actor(obs_dim, action_dim, hidden=tuple(config.hidden))
+        qvalue = make_qvalue(
+            obs_dim, action_dim, hidden=self.critic_hidden, layer_norm=config.layer_norm
         )
+        self.loss = self.build_loss(self.actor, qvalue)
         self.target_update = SoftUpdate(self.loss, tau=config.tau)
         params = {
             "actor": self.loss.actor_network_params.values(True, True),
             "qvalue": self.loss.qvalue_network_params.values(True, True),
             "alpha": [self.loss.log_alpha],
         }
-        self.optimizers = {k: torch.optim.Adam(list(v), lr=config.lr) for k, v in params.items()}
+        self.optimizers = {
+            k: torch.optim.Adam(list(v), lr=config.lr, fused=self.fused_adam or None)
+            for k, v in params.items()
+        }
+
+    @property
+    def critic_hidden(self) -> tuple[int, ...]:
+        """The critics' hidden layers: ``config.critic_hidden``, else ``config.hidden``."""
+        return tuple(self.config.critic_hidden or self.config.hidden)
+
+    def build_loss(self, actor: ProbabilisticActor, qvalue: ValueOperator) -> SACLoss:
+        """SAC's loss (:func:`make_loss`) with the config's ensemble size, gamma and alpha."""
+        cfg = self.config
+        return make_loss(
+            actor,
+            qvalue,
+            self.action_dim,
+            num_qvalue_nets=cfg.num_qvalue_nets,
+            gamma=cfg.gamma,
+            alpha_init=cfg.alpha_init,
+        )
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One SAC step on ``batch``; returns the detached loss terms, ``alpha`` and ``entropy``.
@@ -180,7 +212,7 @@ class SACAgent:
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
         self.target_update.step()
-        return out.select("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy").detach()
+        return out.select(*SAC_LOSS_NAMES).detach()
 
     def state_dict(self, *, optimizers: bool = True) -> dict:
         """Everything to rebuild the agent: sizes, config, loss (networks, targets, log-alpha)
@@ -188,6 +220,7 @@ class SACAgent:
         state = {
             "obs_dim": self.obs_dim,
             "action_dim": self.action_dim,
+            "sparse": self.sparse,
             "config": asdict(self.config),
             "loss": self.loss.state_dict(),
         }
@@ -196,12 +229,14 @@ class SACAgent:
         return state
 
     @classmethod
-    def from_state_dict(cls, state: dict) -> SACAgent:
-        """The agent of :meth:`state_dict` (optimizer states too, when saved). The optimizer
-        states are copied: torch's ``load_state_dict`` keeps same-device tensors as they are, so
-        an agent rebuilt from another's in-memory state would share its Adam moments."""
-        config = {**state["config"], "hidden": tuple(state["config"]["hidden"])}
-        agent = cls(state["obs_dim"], state["action_dim"], SACConfig(**config))
+    def from_state_dict(cls, state: dict, **kwargs) -> SACAgent:
+        """The agent of :meth:`state_dict` (optimizer states too, when saved), ``kwargs`` passed
+        on to the constructor. The optimizer states are copied: torch's ``load_state_dict``
+        keeps same-device tensors as they are, so an agent rebuilt from another's in-memory
+        state would share its Adam moments."""
+        config = cls.config_class.from_dict(state["config"])
+        sparse = state.get("sparse", False)
+        agent = cls(state["obs_dim"], state["action_dim"], config, sparse=sparse, **kwargs)
         agent.loss.load_state_dict(state["loss"])
         for key, optimizer_state in state.get("optimizers", {}).items():
             agent.optimizers[key].load_state_dict(copy.deepcopy(optimizer_state))

@@ -162,6 +162,39 @@ class DiffusionChunkPolicy(nn.Module):
             self.train(was_training)
         return x.view(*batch, num_samples, self.chunk, self.action_dim)
 
+    @torch.no_grad()
+    def sample_chunks_from_noise(
+        self, cond: Tensor, noise: Tensor, steps: int | None = None
+    ) -> Tensor:
+        """The DDIM (eta=0) chunk for each initial noise: ``cond [..., D]``, ``noise [..., H_π·A]``
+        -> ``[..., H_π, A]``, a deterministic function of ``(cond, noise)`` on the same ε-network
+        and schedule as :meth:`sample_chunks` (DSRL steers the DP through this map).
+
+        ``steps`` (default K) of the K trained steps, evenly spaced from K-1 down to 0; each
+        step is ``x <- sqrt(ᾱ_prev)·x̂₀ + sqrt(1-ᾱ_prev)·ε`` with x̂₀ clipped to [-1, 1] as in
+        :meth:`sample_chunks` (diffusers' DDIM with ``clip_sample=True``), so the last x̂₀ is
+        the chunk. Runs the denoiser in eval mode, like :meth:`sample_chunks`.
+        """
+        steps = self.denoising_steps if steps is None else steps
+        if not 1 <= steps <= self.denoising_steps:
+            raise ValueError(f"steps must be in [1, {self.denoising_steps}], got {steps}")
+        batch = cond.shape[:-1]
+        rows = cond.reshape(-1, cond.shape[-1])
+        x = noise.reshape(rows.shape[0], self.chunk * self.action_dim).to(rows.dtype)
+        ks = torch.linspace(self.denoising_steps - 1, 0, steps).round().long().tolist()
+        abar = self.sqrt_abar.pow(2)
+        was_training = self.training
+        self.eval()
+        try:
+            for i, k in enumerate(ks):
+                eps = self.epsilon(x, torch.full((1,), k, device=cond.device), rows)
+                x0 = ((x - self.sqrt_one_minus_abar[k] * eps) / self.sqrt_abar[k]).clamp(-1, 1)
+                abar_prev = abar[ks[i + 1]] if i + 1 < len(ks) else abar.new_ones(())
+                x = abar_prev.sqrt() * x0 + (1 - abar_prev).sqrt() * eps
+        finally:
+            self.train(was_training)
+        return x.view(*batch, self.chunk, self.action_dim)
+
     def deterministic_chunks(self, cond: Tensor) -> Tensor:
         """One chunk per condition ``[..., H_π, A]``: a sample from the global RNG, or the mean
         of ``deterministic_draws`` samples (docstring)."""
