@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import torch
 from tensordict import TensorDict
 from torch import Tensor, nn
 
@@ -52,6 +53,20 @@ class PretrainedDP(nn.Module):
     def chunk_from_noise(self, observation: Tensor, noise: Tensor, steps: int | None = None):
         """The DDIM (eta=0) chunk ``[..., H_π, A]`` of ``noise [..., H_π·A]`` at ``observation``."""
         return self.dp.sample_chunks_from_noise(self.cond(observation), noise, steps)
+
+    def check_fits(self, obs_dim: int, action_dim: int) -> None:
+        """ValueError when the DP acts in another action space or reads other observations."""
+        try:
+            self.cond(torch.zeros(1, obs_dim))
+        except RuntimeError as err:
+            raise ValueError(
+                f"init_from: {self.source} does not read {obs_dim}-dim observations ({err})"
+            ) from err
+        if self.dp.action_dim != action_dim:
+            raise ValueError(
+                f"init_from: {self.source} is a DP for {self.dp.action_dim}-dim actions, "
+                f"the task has {action_dim}"
+            )
 
     def train(self, mode: bool = True) -> PretrainedDP:
         """Like ``nn.Module.train``; the frozen encoder stays in eval mode."""
