@@ -1,5 +1,5 @@
-"""The comparison grid: BC, MODIP (planner and policy only), BC continued, MLP prior and RLPD
-x seeds, one task.
+"""The comparison grid: BC, MODIP (planner and policy only), BC continued, MLP prior, RLPD,
+DSRL and PA-RL x seeds, one task.
 
     python benchmarks/compare.py grid=<grid.yaml> [key=value ...]
     python benchmarks/compare.py task=hopper dataset=local/hopper/medium-v0 seeds=[0,1,2] \\
@@ -10,12 +10,13 @@ x seeds, one task.
 Keys (``GridConfig``; a ``grid=`` YAML file gives them as a mapping, ``key=value`` arguments
 override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset``,
 ``dataset_kind``, ``dataset_root`` (default: the task's own data and loader), ``seeds``,
-``methods`` (any of ``modip``, ``bc_continued``, ``prior_mlp``, ``rlpd``), ``total_steps``
-(the online env-step budget of every method: MODIP's ``online.total_steps``, RLPD's
-``total_steps``), ``eval_every``, ``eval_episodes``, ``last_evals`` (the table's second
-read-out: each seed's mean over its last ``last_evals`` evaluations), ``max_episode_steps``
-(default: the task's), ``modip`` and ``rlpd`` (lists of extra ``key=value`` arguments for
-those entry points; a list given replaces the default one, ``GridConfig``), ``grid_dir``,
+``methods`` (any of ``modip``, ``bc_continued``, ``prior_mlp``, ``rlpd``, ``dsrl``, ``parl``),
+``total_steps`` (the online env-step budget of every method: MODIP's ``online.total_steps``,
+the baselines' ``total_steps``), ``eval_every``, ``eval_episodes``, ``last_evals`` (the
+table's second read-out: each seed's mean over its last ``last_evals`` evaluations),
+``max_episode_steps`` (default: the task's), ``modip``, ``rlpd``, ``dsrl`` and ``parl`` (lists
+of extra ``key=value`` arguments for those entry points; a list given replaces the default
+one, ``GridConfig``), ``grid_dir``,
 ``results_dir``, ``dataset_fingerprint``, ``mode`` (``run``, ``report`` or ``reread``),
 ``reread_episodes`` and ``reread_seed``.
 
@@ -42,7 +43,20 @@ What it does: each (method, seed) is one subprocess with its own run directory
 - ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP prior, paper
   Table 2), reported by its planner; it starts from the ``modip`` run's model stage too (the
   model stage never calls the actor), so only the prior differs;
-- ``rlpd`` is ``python -m torchrl_modip.baselines.rlpd``.
+- ``rlpd`` is ``python -m torchrl_modip.baselines.rlpd`` (random networks, the offline data in
+  its replay);
+- ``dsrl`` and ``parl`` are ``python -m torchrl_modip.baselines.dsrl`` / ``.parl`` started from
+  the ``modip`` run's BC of the same seed (``init_from=<modip run>/checkpoints/last.pt``, whose
+  frozen BC actor and encoder they read), so every DP-based method starts from one BC.
+
+A method that starts from the ``modip`` run (``bc_continued``, ``prior_mlp``, ``dsrl``,
+``parl``) does not start without it: when that run's checkpoint is absent the run is not
+launched and fails with one line naming the file (run ``modip`` for that seed first), instead
+of pretraining afresh. Each launch records what it starts from in ``<run dir>/init_from.json``:
+``{"path", "fingerprint"}`` (of the model stage's networks for ``bc_continued`` and
+``prior_mlp``; of the BC DP and its encoder for ``dsrl`` and ``parl``, as their own results
+say) or ``"none"`` (``modip``, ``rlpd``); the results kept in ``results_dir`` carry it as
+``init_from``.
 
 Every method gets the same data (never downloaded, never a recorded fallback), budget, episode
 length and evaluation (``eval_episodes`` deterministic episodes, reset seeds
@@ -63,7 +77,8 @@ for every run, in each of its method's modes (``torchrl_modip.evaluate``; the BC
 ``modip`` and ``prior_mlp`` runs too). Each read-out is kept beside the run and in
 ``results_dir/reread/`` (stamped like the results), and is not read again; ``table.md`` then
 gets a second table: per seed, mean ± std, and the paired difference to BC of the same seed
-(mean ± standard error over seeds). RLPD's checkpoints are not MODIP agents and are not re-read.
+(mean ± standard error over seeds). The baselines' checkpoints (RLPD, DSRL, PA-RL) are not
+MODIP agents and are not re-read.
 """
 
 from __future__ import annotations
@@ -79,9 +94,12 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from tensordict import TensorDict
 
 from torchrl_modip.baselines.online import default_task
+from torchrl_modip.baselines.pretrained import load_pretrained_dp
 from torchrl_modip.data import dataset_fingerprint
+from torchrl_modip.training.checkpoint import load_checkpoint
 from torchrl_modip.training.config import TaskConfig
 from torchrl_modip.training.outputs import CHECKPOINT, PRETRAINED_CHECKPOINT, write_json
 from torchrl_modip.training.tasks import load_task_dataset
@@ -92,7 +110,8 @@ MODIP_SCRIPT = ROOT / "examples" / "modip_d4rl.py"
 
 @dataclass(frozen=True)
 class Method:
-    """How a method runs (``entry``: ``modip`` or ``rlpd``, MODIP's ``ablation``), which of
+    """How a method runs (``entry``: ``modip`` or a baseline of ``BASELINES``, MODIP's
+    ``ablation``), which of
     its ``results.json`` history keys are reported, under which label, and which method's run
     of the same seed it starts from, after that run's model stage (``init_from``)."""
 
@@ -105,7 +124,8 @@ class Method:
 
     @property
     def reread(self) -> tuple[tuple[str, str], ...]:
-        """What ``mode=reread`` evaluates: (label, mode); none for RLPD (not a MODIP agent)."""
+        """What ``mode=reread`` evaluates: (label, mode); none for a baseline (not a MODIP
+        agent)."""
         return (*self.reread_also, *self.curves) if self.entry == "modip" else ()
 
 
@@ -133,7 +153,11 @@ METHODS = {
         reread_also=(("MLP prior: its Gaussian BC", "bc"), ("MLP prior: actor alone", "policy")),
     ),
     "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
+    # The diffusion-policy peers, from the same BC as MODIP's run (its frozen BC actor).
+    "dsrl": Method("dsrl", None, (("DSRL", "policy"),), pretrained_by="modip"),
+    "parl": Method("parl", None, (("PA-RL", "policy"),), pretrained_by="modip"),
 }
+BASELINES = ("rlpd", "dsrl", "parl")  # entry points python -m torchrl_modip.baselines.<name>
 
 
 @dataclass(frozen=True)
@@ -155,7 +179,10 @@ class GridConfig:
     # data's states after 20k, not after the preset's 3k; docs/evidence.md "Hopper-medium, the
     # first dataset"), competent data.
     modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
-    rlpd: tuple[str, ...] = ("utd=5",)
+    # The baselines at their own recipes (their entry points' defaults; RLPD's is UTD 20).
+    rlpd: tuple[str, ...] = ()
+    dsrl: tuple[str, ...] = ()
+    parl: tuple[str, ...] = ()
     grid_dir: str = "runs/compare"
     # A folder to commit: each finished run's results.json (a few kB) stamped with the data's
     # fingerprint, so a grid too long for one machine is finished on others (README).
@@ -234,7 +261,7 @@ def parse_grid(argv: Sequence[str]) -> GridConfig:
     bad = sorted(set(values) - known)
     if bad:
         raise ValueError(f"unknown grid keys {bad} (keys: {sorted(known)})")
-    for key in ("seeds", "methods", "modip", "rlpd"):
+    for key in ("seeds", "methods", "modip", *BASELINES):
         if key in values:
             value = values[key]
             values[key] = tuple(value) if isinstance(value, list) else (value,)
@@ -250,15 +277,46 @@ def parse_grid(argv: Sequence[str]) -> GridConfig:
     return cfg
 
 
+def init_source(cfg: GridConfig, method: str, seed: int) -> Path | None:
+    """The checkpoint of the ``modip`` run of ``seed`` that ``method`` starts from (None: it
+    starts on its own, or resumes its own checkpoint); ValueError when it is absent."""
+    spec, run_dir = METHODS[method], cfg.run_dir(method, seed)
+    if spec.pretrained_by is None or (spec.entry == "modip" and (run_dir / CHECKPOINT).is_file()):
+        return None
+    stage = CHECKPOINT if spec.entry in BASELINES else PRETRAINED_CHECKPOINT
+    source = cfg.run_dir(spec.pretrained_by, seed) / stage
+    if not source.is_file():
+        raise ValueError(
+            f"{method}-s{seed} starts from {source}, which does not exist: run method "
+            f"{spec.pretrained_by} for seed {seed} first (its run directory is needed, not only "
+            "its kept results)"
+        )
+    return source
+
+
+def init_record(cfg: GridConfig, method: str, seed: int) -> dict | str:
+    """What a launch starts from (module docstring): ``{"path", "fingerprint"}`` or ``"none"``."""
+    source = init_source(cfg, method, seed)
+    if source is None:
+        return "none"
+    if METHODS[method].entry in BASELINES:
+        return load_pretrained_dp(source).init_from()
+    agent = load_checkpoint(source)["agent"]
+    return {"path": str(source), "fingerprint": dataset_fingerprint(TensorDict(agent, []))}
+
+
 def command(cfg: GridConfig, method: str, seed: int) -> list[str]:
-    """The subprocess command of one run, resuming it where its checkpoint allows."""
+    """The subprocess command of one run, resuming it where its checkpoint allows; ValueError
+    when the run it starts from is absent (:func:`init_source`)."""
     run_dir, spec = cfg.run_dir(method, seed), METHODS[method]
-    if spec.entry == "rlpd":
+    source = init_source(cfg, method, seed)
+    init = [] if source is None else [f"init_from={source}"]
+    if spec.entry in BASELINES:
         root = [f"dataset_root={cfg.dataset_root}"] if cfg.dataset_root else []
         return [
             sys.executable,
             "-m",
-            "torchrl_modip.baselines.rlpd",
+            f"torchrl_modip.baselines.{spec.entry}",
             f"task={cfg.task}",
             f"dataset={cfg.dataset}",
             f"dataset_kind={cfg.dataset_kind}",
@@ -270,16 +328,13 @@ def command(cfg: GridConfig, method: str, seed: int) -> list[str]:
             f"eval_every={cfg.eval_every}",
             f"eval_episodes={cfg.eval_episodes}",
             "progress=false",
-            *cfg.rlpd,
+            *init,
+            *getattr(cfg, spec.entry),
             "resume=true",  # a fresh start when there is no checkpoint yet
         ]
     root = [f"task.dataset_root={cfg.dataset_root}"] if cfg.dataset_root else []
     # MODIP refuses resume=true without a checkpoint; with one it keeps the checkpoint's config.
     resume = (run_dir / CHECKPOINT).is_file()
-    init = []
-    if spec.pretrained_by and not resume:
-        shared = cfg.run_dir(spec.pretrained_by, seed) / PRETRAINED_CHECKPOINT
-        init = [f"init_from={shared}"] if shared.is_file() else []
     return [
         sys.executable,
         str(MODIP_SCRIPT),
@@ -340,7 +395,9 @@ def archive(cfg: GridConfig, method: str, seed: int, results: dict, fingerprint:
     if path is None or path.is_file():
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, {**results, "dataset_fingerprint": fingerprint})
+    launched = cfg.run_dir(method, seed) / "init_from.json"
+    init = json.loads(launched.read_text()) if launched.is_file() else results.get("init_from")
+    write_json(path, {**results, "init_from": init, "dataset_fingerprint": fingerprint})
     print(f"compare: {method}-s{seed} kept in {path}")
 
 
@@ -359,10 +416,18 @@ def run_grid(cfg: GridConfig) -> list[str]:
                 archive(cfg, method, seed, results, fingerprint)
                 continue
             run_dir = cfg.run_dir(method, seed)
+            try:
+                cmd = command(cfg, method, seed)
+            except ValueError as err:  # what it starts from is absent: never pretrain afresh
+                print(f"compare: {name} cannot start: {err}", flush=True)
+                failed.append(name)
+                continue
             run_dir.mkdir(parents=True, exist_ok=True)
+            if not (run_dir / "init_from.json").is_file():  # the first launch's start
+                write_json(run_dir / "init_from.json", init_record(cfg, method, seed))
             print(f"compare: {name} running (output: {run_dir / 'grid.log'})", flush=True)
             with open(run_dir / "grid.log", "a") as log:
-                code, stopped = _run_child(command(cfg, method, seed), log)
+                code, stopped = _run_child(cmd, log)
             if stopped:
                 print(f"compare: stopped by SIGTERM during {name}; rerun the command to resume")
                 return [*failed, name]

@@ -22,6 +22,8 @@ from tensordict import TensorDict
 from torch import nn
 
 from torchrl_modip.baselines import make_replay_buffer, rlpd
+from torchrl_modip.baselines.online import parse_baseline_args
+from torchrl_modip.baselines.pretrained import load_pretrained_dp
 from torchrl_modip.collect import collect
 from torchrl_modip.data import dataset_fingerprint, load_minari
 from torchrl_modip.evaluate import run as evaluate
@@ -46,6 +48,8 @@ RLPD_TINY = [
     "max_episode_steps=20",
     "progress=false",
 ]
+PARL_TINY = ["hidden=[16,16]", "batch_size=8", "distill_batch=8", "utd=1", "warmup=20"]
+PARL_TINY += ["num_samples=4", "top_k=2", "target_samples=2"]
 # test_training.TINY's MODIP sizes; budget, evaluation and episode length are the grid's.
 GRID_KEYS = ("online.total_steps", "eval.every", "eval.episodes", "task.max_episode_steps")
 MODIP_TINY = ["preset=smoke"] + [o for o in TINY if not o.startswith(GRID_KEYS + ("progress",))]
@@ -66,10 +70,10 @@ def minari_root(tmp_path_factory) -> Path:
     return root
 
 
-def _transitions(n: int, value: float, obs_dim: int = 3) -> TensorDict:
+def _transitions(n: int, value: float, obs_dim: int = 3, reward: float = 0.0) -> TensorDict:
     obs = torch.full((n, obs_dim), value)
     flag = torch.zeros(n, 1, dtype=torch.bool)
-    next_ = {"observation": obs, "reward": torch.zeros(n, 1)}
+    next_ = {"observation": obs, "reward": torch.full((n, 1), reward)}
     next_.update(terminated=flag, truncated=flag, done=flag)
     return TensorDict(observation=obs, action=torch.zeros(n, 1), next=next_, batch_size=[n])
 
@@ -86,11 +90,12 @@ def test_symmetric_batches_are_half_offline_half_online():
 
 
 def test_ensemble_size_layer_norm_and_subset_min_target():
+    """RLPD's defaults: 10 LayerNorm critics, the target's min over a random 2 of them."""
     torch.manual_seed(0)
-    config = rlpd.RLPDConfig(hidden=(8, 8), num_qvalue_nets=7, num_min_q=2, backup_entropy=False)
+    config = rlpd.RLPDConfig(hidden=(8, 8), backup_entropy=False)
     agent = rlpd.RLPDAgent(3, 1, config, sparse=False)
     loss = agent.loss
-    assert loss.qvalue_network_params.batch_size == torch.Size([7])
+    assert loss.qvalue_network_params.batch_size == torch.Size([10])
     norms = [m for m in loss.qvalue_network.modules() if isinstance(m, nn.LayerNorm)]
     assert len(norms) == 2 and not any(isinstance(m, nn.LayerNorm) for m in agent.actor.modules())
     assert loss.target_entropy == -0.5  # RLPD: -action_dim / 2
@@ -99,19 +104,48 @@ def test_ensemble_size_layer_norm_and_subset_min_target():
     for key, value in target.items(True, True):
         value.data.zero_()
         if key[-1] == "bias" and value.shape[-1] == 1:
-            value.data.copy_(torch.arange(7.0).reshape(7, 1))
+            value.data.copy_(torch.arange(10.0).reshape(10, 1))
     batch = _transitions(4, 0.5)
     draws = [loss._compute_target_v2(batch)[0].item() / config.gamma for _ in range(300)]
-    assert set(round(d) for d in draws) <= set(range(6)) and len(set(draws)) > 2
-    # min of 2 of 7 without replacement: P(min = k) = (6 - k) / 21, E = 35 / 21 (sd 1.49)
-    assert abs(sum(draws) / len(draws) - 5 / 3) < 0.25
+    assert set(round(d) for d in draws) <= set(range(9)) and len(set(draws)) > 2
+    # min of 2 of 10 without replacement: P(min = k) = (9 - k) / 45, E = 8 / 3 (sd 2.2)
+    assert abs(sum(draws) / len(draws) - 8 / 3) < 0.4
     out = agent.update(rlpd.sample_symmetric(*[_buffer(v) for v in (0.0, 1.0)], 2, 8))
     assert set(out.keys()) == {"loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"}
 
 
-def _buffer(value: float):
+def _critic_linears(agent) -> int:
+    return sum(isinstance(m, nn.Linear) for m in agent.loss.qvalue_network.modules())
+
+
+def test_rlpd_recipe_on_sparse_tasks_and_the_earlier_settings_by_flags():
+    config = rlpd.RLPDConfig()
+    assert (config.utd, config.warmup, config.layer_norm) == (20, 1000, True)
+    torch.manual_seed(0)
+    small = rlpd.RLPDConfig(hidden=(8, 8), batch_size=8)
+    sparse = rlpd.RLPDAgent(3, 1, small, sparse=True)
+    dense = rlpd.RLPDAgent(3, 1, small, sparse=False)
+    assert _critic_linears(sparse) == 4 and _critic_linears(dense) == 3  # 3 hidden layers
+    assert not sparse.loss.backup_entropy and dense.loss.backup_entropy
+    successes = [_buffer(v, reward=1.0) for v in (0.0, 1.0)]  # every step a success
+    seen = {}
+    for name, agent in (("sparse", sparse), ("dense", dense)):
+        agent.update = lambda batches, name=name: seen.setdefault(name, batches)
+        agent.learn(*successes)
+    assert seen["sparse"].shape == (20, 8)  # utd minibatches, half offline, half online
+    assert (seen["sparse"]["next", "reward"] == 0).all()  # r - 1: -1/0 rewards
+    assert (seen["dense"]["next", "reward"] == 1).all()
+    args = ["task=lift", "run_dir=x", "utd=5", "warmup=5000", "reward_offset=0"]
+    args += ["critic_hidden=[8,8]", "hidden=[8,8]"]
+    old = parse_baseline_args(args, rlpd.CONFIG_ARGS, rlpd.RLPDConfig.from_dict)["config"]
+    assert (old.utd, old.warmup) == (5, 5000)
+    old_agent = rlpd.RLPDAgent(3, 1, old, sparse=True)
+    assert old_agent.reward_offset == 0 and _critic_linears(old_agent) == 3
+
+
+def _buffer(value: float, reward: float = 0.0):
     buffer = make_replay_buffer(20, 8)
-    buffer.extend(_transitions(20, value))
+    buffer.extend(_transitions(20, value, reward=reward))
     return buffer
 
 
@@ -187,6 +221,8 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
         "max_episode_steps": 20,
         "modip": MODIP_TINY,
         "rlpd": ["hidden=[16,16]", "batch_size=8", "utd=1", "warmup=20", "num_qvalue_nets=3"],
+        "dsrl": ["hidden=[16,16]", "batch_size=8", "utd=1", "warmup=20"],
+        "parl": PARL_TINY,
         "grid_dir": str(tmp_path / "grid"),
         "results_dir": str(tmp_path / "kept"),
     }
@@ -199,7 +235,7 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     labels = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
     expected = [compare.BC_LABEL, "MODIP (planner)", "MODIP (policy only)"]
     expected += ["BC continued (policy only)", "MODIP, no distillation (planner)"]
-    assert labels[1:] == expected + ["MLP prior (planner)", "RLPD"]
+    assert labels[1:] == expected + ["MLP prior (planner)", "RLPD", "DSRL", "PA-RL"]
     # Two online evaluations (20, 40): the second read-out is their mean, the first the last.
     curves = json.loads((tmp_path / "grid" / "modip-s0" / "results.json").read_text())["history"]
     row = next(line for line in table.splitlines() if line.startswith("| MODIP (planner)"))
@@ -220,7 +256,19 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     assert all(len(v) == 1 for v in summary["finals"].values())
     # A rerun skips every finished run; report mode only redraws.
     runs = sorted(p.name for p in (tmp_path / "grid").iterdir() if p.is_dir())
-    assert runs == ["bc_continued-s0", "modip-s0", "prior_mlp-s0", "rlpd-s0"]
+    assert runs == ["bc_continued-s0", "dsrl-s0", "modip-s0", "parl-s0", "prior_mlp-s0", "rlpd-s0"]
+    # The peers started from MODIP's BC: their kept results name it (path and fingerprint).
+    bc_source = tmp_path / "grid" / "modip-s0" / "checkpoints" / "last.pt"
+    bc = load_pretrained_dp(bc_source)
+    for peer in ("dsrl", "parl"):
+        kept = json.loads((tmp_path / "kept" / f"{peer}-s0.json").read_text())
+        assert kept["method"] == peer and kept["init_from"] == bc.init_from()
+        assert kept["init_from"]["path"] == str(bc_source)
+    inits = {r: json.loads((tmp_path / "kept" / f"{r}.json").read_text()) for r in runs}
+    inits = {r: kept["init_from"] for r, kept in inits.items()}
+    assert inits["modip-s0"] == inits["rlpd-s0"] == "none"
+    assert inits["bc_continued-s0"] == inits["prior_mlp-s0"]
+    assert inits["prior_mlp-s0"]["path"] == str(shared)
     mtimes = {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
     assert compare.main([f"grid={path}"]) == 0
     assert compare.main([f"grid={path}", "mode=report", "seeds=[0,1]"]) == 1  # s1 missing
@@ -349,6 +397,27 @@ def test_sigterm_while_the_run_starts_is_passed_on():
     assert out.stdout.strip() == f"({-signal.SIGTERM}, True)"
 
 
+def test_a_run_from_modip_refuses_to_start_without_it(minari_root, tmp_path, capsys):
+    """bc_continued, prior_mlp, DSRL and PA-RL start from the modip run of their seed; without
+    it they are not launched (no silent fresh pretraining): each fails naming the file."""
+    grid = compare.GridConfig(
+        task="hopper",
+        dataset=DATASET,
+        dataset_root=str(minari_root),
+        seeds=(0,),
+        methods=("bc_continued", "prior_mlp", "dsrl", "parl"),
+        total_steps=20,
+        eval_every=20,
+        grid_dir=str(tmp_path / "grid"),
+    )
+    assert compare.run_grid(grid) == [f"{m}-s0" for m in grid.methods]
+    out = capsys.readouterr().out
+    missing = tmp_path / "grid" / "modip-s0" / "checkpoints"
+    assert f"{missing / 'pretrained_model.pt'}, which does not exist" in out
+    assert f"dsrl-s0 cannot start: dsrl-s0 starts from {missing / 'last.pt'}" in out
+    assert not any((tmp_path / "grid" / f"{m}-s0").exists() for m in grid.methods)
+
+
 def test_report_leaves_out_modes_a_run_did_not_evaluate(tmp_path):
     """A run made with ``eval.modes=[policy]`` has no planner entries: the report gives its
     policy and BC rows and no planner row, instead of failing on the missing key."""
@@ -378,6 +447,9 @@ def test_shipped_grids_compose(path, tmp_path):
     with the budget, evaluation and recipe the file names (run directories under tmp_path: a
     grid run in the checkout, with its checkpoints, would change the commands)."""
     grid = compare.parse_grid([f"grid={path}", f"grid_dir={tmp_path}"])
+    stage = grid.run_dir("modip", 1) / compare.PRETRAINED_CHECKPOINT
+    stage.parent.mkdir(parents=True)
+    stage.touch()  # the commands only name MODIP's model stage, which the variants start from
     argv = compare.command(grid, "prior_mlp", 1)[2:]
     cfg = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
     assert (cfg.task.name, cfg.task.dataset, cfg.seed) == (grid.task, grid.dataset, 1)
@@ -391,5 +463,5 @@ def test_shipped_grids_compose(path, tmp_path):
     argv = compare.command(grid, "modip", 1)[2:]
     modip = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
     differ = {k for k, v in control.to_dict().items() if modip.to_dict()[k] != v}
-    assert differ == {"ablation", "online", "run_dir"}
+    assert differ == {"ablation", "online", "run_dir", "init_from"}  # from MODIP's model stage
     assert control.replace(**{"online.policy_target": "planner"}).online == modip.online

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from test_baselines import one_thread  # noqa: F401  (autouse: one thread, the machine is shared)
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs import GymWrapper, TransformedEnv
@@ -23,14 +24,6 @@ from torchrl_modip.baselines.pretrained import PretrainedDP
 from torchrl_modip.modules import DiffusionChunkPolicy, PolicyCondition
 
 BEST = 0.6
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 class Bandit(gym.Env):
