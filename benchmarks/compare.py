@@ -179,7 +179,7 @@ class GridConfig:
     # data's states after 20k, not after the preset's 3k; docs/evidence.md "Hopper-medium, the
     # first dataset"), competent data.
     modip: tuple[str, ...] = ("preset=quick", "recipe=competent", "offline.model_steps=20000")
-    # The baselines at their own recipes (their entry points' defaults; RLPD's is UTD 20).
+    # The baselines at their own recipes (their entry points' defaults; RLPD's and DSRL's UTD 10).
     rlpd: tuple[str, ...] = ()
     dsrl: tuple[str, ...] = ()
     parl: tuple[str, ...] = ()

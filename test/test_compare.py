@@ -120,7 +120,7 @@ def _critic_linears(agent) -> int:
 
 def test_rlpd_recipe_on_sparse_tasks_and_the_earlier_settings_by_flags():
     config = rlpd.RLPDConfig()
-    assert (config.utd, config.warmup, config.layer_norm) == (20, 1000, True)
+    assert (config.utd, config.warmup, config.layer_norm) == (10, 1000, True)
     torch.manual_seed(0)
     small = rlpd.RLPDConfig(hidden=(8, 8), batch_size=8)
     sparse = rlpd.RLPDAgent(3, 1, small, sparse=True)

@@ -5,7 +5,7 @@ over the initial noise of a frozen BC diffusion policy.
         init_from=<MODIP run dir or checkpoint past its BC stage> [dataset=<id or path>]
         [dataset_kind=...] [dataset_root=...] [total_steps=1000000] [seed=0]
         [eval_every=10000] [eval_episodes=<task's>] [max_episode_steps=<task's>]
-        [max_noise=1.5] [ddim_steps=<the DP's K>] [utd=20] [warmup=1000] [hidden=[256,256]]
+        [max_noise=1.5] [ddim_steps=<the DP's K>] [utd=10] [warmup=1000] [hidden=[256,256]]
         [batch_size=256] [resume=false] [progress=true] [threads=1]
 
 Why: DSRL is the peer that improves a BC diffusion policy online without touching its weights,
@@ -26,8 +26,9 @@ What it is:
   a tanh-Gaussian actor, two critics on (state, noise)) on the online transitions; its tanh
   output scaled by ``max_noise`` bounds the noise to [-max_noise, max_noise] as DSRL's
   ``action_magnitude`` does (1.5 here; DSRL's configs use 1 to 2.5). ``utd`` SAC steps per env
-  step (20, the UTD of RLPD's recipe). The first ``warmup`` env steps act with uniform noise in
-  the box (the DP's own behaviour, roughly) and take no update.
+  step (10, as RLPD here: DSRL runs a high UTD, and 20 halves the steps per second on CPU).
+  The first ``warmup`` env steps act with uniform noise in the box (the DP's own behaviour,
+  roughly) and take no update.
 - **DSRL-SAC, not DSRL-NA.** Noise aliasing (a critic over actions trained on transitions, a
   noise critic distilled from it) is DSRL's variant for learning from data whose noise is not
   known, i.e. offline data; online, every transition carries the noise that made it, and the
@@ -61,7 +62,7 @@ from torchrl_modip.training.config import TaskConfig
 
 USAGE = (
     f"usage: python -m torchrl_modip.baselines.dsrl {COMMON_USAGE} init_from=<MODIP run> "
-    "[max_noise=1.5] [ddim_steps=K] [utd=20] [warmup=1000] [hidden=[256,256]] [batch_size=256]"
+    "[max_noise=1.5] [ddim_steps=K] [utd=10] [warmup=1000] [hidden=[256,256]] [batch_size=256]"
 )
 
 
@@ -72,7 +73,7 @@ class DSRLConfig(SACConfig):
     init_from: str = ""
     max_noise: float = 1.5
     ddim_steps: int | None = None  # None: all K trained steps
-    utd: int = 20
+    utd: int = 10
     warmup: int = 1000
 
     def check(self) -> None:

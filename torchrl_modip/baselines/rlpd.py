@@ -2,7 +2,7 @@
 
     python -m torchrl_modip.baselines.rlpd task=<task> run_dir=<dir> [dataset=<id or path>]
         [dataset_kind=minari|d4rl_hdf5|robomimic_hdf5] [dataset_root=<minari root>]
-        [total_steps=1000000] [utd=20] [seed=0] [eval_every=10000] [eval_episodes=<task's>]
+        [total_steps=1000000] [utd=10] [seed=0] [eval_every=10000] [eval_episodes=<task's>]
         [max_episode_steps=<task's>] [warmup=1000] [hidden=[256,256]]
         [critic_hidden=<3 layers on sparse tasks, else hidden>] [batch_size=256]
         [num_qvalue_nets=10] [num_min_q=2] [backup_entropy=<not sparse>]
@@ -22,7 +22,9 @@ recipe, as in the authors' code (``ikostrikov/rlpd``: ``configs/rlpd_config.py``
   on sparse tasks (RLPD's Antmaze/Adroit setting), 2 on dense ones.
 - **High update-to-data**: per env step, ``utd`` critic steps on ``utd`` separate minibatches
   (each followed by the target update), then one actor and one temperature step on the last
-  minibatch. UTD 20, the paper's.
+  minibatch. UTD 10: the paper's 20 costs twice the wall time, which on CPU is 4x a MODIP
+  run's (hopper: 0.55 env steps/s at UTD 20, 0.97 at UTD 10, one thread of a shared 2-core
+  machine); ``utd=20`` is the paper's setting.
 - **No offline pretraining**: networks start at random; the offline data is only in the buffer.
   The first ``warmup`` env steps take uniform random actions and no updates: 1,000 (with
   offline data in the buffer the updates need not wait for a large online buffer).
@@ -84,7 +86,7 @@ __all__ = [
 ]
 
 USAGE = (
-    f"usage: python -m torchrl_modip.baselines.rlpd {COMMON_USAGE} [utd=20] [warmup=1000] "
+    f"usage: python -m torchrl_modip.baselines.rlpd {COMMON_USAGE} [utd=10] [warmup=1000] "
     "[hidden=[256,256]] [critic_hidden=[...]] [batch_size=256] [num_qvalue_nets=10] "
     "[num_min_q=2] [backup_entropy=true|false] [reward_offset=X] [layer_norm=true]"
 )
@@ -99,7 +101,7 @@ class RLPDConfig(SACConfig):
     layer_norm: bool = True
     num_qvalue_nets: int = 10
     num_min_q: int = 2
-    utd: int = 20
+    utd: int = 10
     backup_entropy: bool | None = None
     reward_offset: float | None = None
     warmup: int = 1000
