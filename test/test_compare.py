@@ -132,7 +132,7 @@ def test_rlpd_recipe_on_sparse_tasks_and_the_earlier_settings_by_flags():
     for name, agent in (("sparse", sparse), ("dense", dense)):
         agent.update = lambda batches, name=name: seen.setdefault(name, batches)
         agent.learn(*successes)
-    assert seen["sparse"].shape == (20, 8)  # utd minibatches, half offline, half online
+    assert seen["sparse"].shape == (10, 8)  # utd minibatches, half offline, half online
     assert (seen["sparse"]["next", "reward"] == 0).all()  # r - 1: -1/0 rewards
     assert (seen["dense"]["next", "reward"] == 1).all()
     args = ["task=lift", "run_dir=x", "utd=5", "warmup=5000", "reward_offset=0"]
