@@ -48,7 +48,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import torch
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector
 from torchrl.modules import ProbabilisticActor
@@ -62,12 +61,13 @@ from torchrl_modip.baselines.online import (
     check_steps,
     mark_interrupted,
     read_log,
+    run_collection,
+    run_training,
     seed_everything,
     write_log,
 )
 from torchrl_modip.cli import boolean, list_of, parse_key_values, run_main
 from torchrl_modip.envs import make_env, task_info
-from torchrl_modip.runtime import RunStopped, StopSignals
 from torchrl_modip.training.checkpoint import (
     load_checkpoint,
     rng_state,
@@ -213,7 +213,7 @@ def train_behaviour(
         _save(run_dir, task, seed, agent, counters, (), result, buffer)
 
     def eval_and_save() -> EvalResult:
-        nonlocal start, last_row
+        nonlocal start, last_row, result
         result = evaluate(
             agent.actor,
             eval_env,
@@ -242,32 +242,28 @@ def train_behaviour(
         bar.set_postfix(eval=f"{result.return_mean:.0f}")
         return result
 
+    def learn(steps: int) -> None:  # UTD 1 past the warm-up
+        if counters.env_steps >= warmup:
+            for _ in range(steps):
+                interval.add_update(agent.update(buffer.sample()))
+                counters.updates += 1
+
     bar = tqdm(total=total_steps, initial=counters.env_steps, disable=not progress, desc=task)
-    try:
-        with StopSignals() as stop:
-            for batch in collector:
-                batch = batch.reshape(-1).select(*TRANSITION_KEYS)
-                buffer.extend(batch)
-                interval.add_steps(batch)
-                counters.env_steps += batch.numel()
-                bar.update(batch.numel())
-                if counters.env_steps >= warmup:
-                    for _ in range(batch.numel()):
-                        interval.add_update(agent.update(buffer.sample()))
-                        counters.updates += 1
-                evaluated = counters.env_steps % eval_every == 0
-                if evaluated or counters.env_steps >= total_steps:
-                    result = eval_and_save()
-                if counters.env_steps < total_steps:
-                    where = f"env step {counters.env_steps}"
-                    stop.check(where, run_dir / "last.pt", None if evaluated else save_mid_interval)
-    except RunStopped as stopped:
-        print(stopped, file=sys.stderr)
-        raise
-    finally:
-        bar.close()
-        collector.shutdown()
-        eval_env.close()
+    run_collection(
+        collector,
+        buffer,
+        counters=counters,
+        interval=interval,
+        learn=learn,
+        eval_and_save=eval_and_save,
+        save_mid_interval=save_mid_interval,
+        eval_first=False,
+        eval_every=eval_every,
+        total_steps=total_steps,
+        last=run_dir / "last.pt",
+        bar=bar,
+        eval_env=eval_env,
+    )
     return result
 
 
@@ -328,11 +324,9 @@ def parse_args(argv: Sequence[str]) -> dict[str, object]:
 
 
 def _run(kwargs: dict) -> str:
-    torch.set_num_threads(kwargs.pop("threads", 1))
-    result = train_behaviour(**kwargs)
-    if result is None:
-        return f"{kwargs['run_dir']} has reached total_steps already"
-    return f"last evaluation return {result.return_mean:.1f}"
+    return run_training(
+        train_behaviour, kwargs, lambda result: f"last evaluation return {result.return_mean:.1f}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

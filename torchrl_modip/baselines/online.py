@@ -368,27 +368,68 @@ def train_online(
         bar.set_postfix(eval=f"{result.metric:.3g}")
         return results
 
+    def learn(steps: int) -> None:  # one learner call per env step past the warm-up
+        for _ in range(min(steps, counters.env_steps - learner.warmup)):
+            interval.add_update(learner.learn(offline, online))
+            counters.updates += learner.updates_per_step
+
     bar = tqdm(
         total=total_steps, initial=counters.env_steps, disable=not progress, desc=learner.method
     )
-    results = None
+    return run_collection(
+        collector,
+        online,
+        counters=counters,
+        interval=interval,
+        learn=learn,
+        eval_and_save=eval_and_save,
+        save_mid_interval=save_mid_interval,
+        eval_first=not history,
+        eval_every=eval_every,
+        total_steps=total_steps,
+        last=last,
+        bar=bar,
+        eval_env=eval_env,
+    )
+
+
+def run_collection(
+    collector: Collector,
+    buffer: TensorDictReplayBuffer,
+    *,
+    counters,
+    interval: Interval,
+    learn: Callable[[int], None],
+    eval_and_save: Callable[[], object],
+    save_mid_interval: Callable[[], None],
+    eval_first: bool,
+    eval_every: int,
+    total_steps: int,
+    last: Path,
+    bar: tqdm,
+    eval_env: EnvBase,
+):
+    """The collection loop of :func:`train_online` and of the behaviour trainer: each batch's
+    transitions into ``buffer``, ``learn(new steps)``, ``eval_and_save()`` every ``eval_every``
+    env steps and at ``total_steps`` (and first, with ``eval_first``); after SIGTERM/SIGINT it
+    stops at the batch boundary with ``last`` written (``save_mid_interval`` between
+    evaluations). ``counters`` has ``env_steps``. Returns the last ``eval_and_save()`` result
+    (None without one); closes ``bar``, ``collector`` and ``eval_env``."""
+    result = None
     try:
         with StopSignals() as stop:
-            if not history:
-                results = eval_and_save()
+            if eval_first:
+                result = eval_and_save()
             for batch in collector:
                 batch = batch.reshape(-1).select(*TRANSITION_KEYS)
-                online.extend(batch)
+                buffer.extend(batch)
                 interval.add_steps(batch)
                 counters.env_steps += batch.numel()
                 bar.update(batch.numel())
-                # One learner call per env step past the warm-up (env step i >= warmup).
-                for _ in range(min(batch.numel(), counters.env_steps - learner.warmup)):
-                    interval.add_update(learner.learn(offline, online))
-                    counters.updates += learner.updates_per_step
+                learn(batch.numel())
                 evaluated = counters.env_steps % eval_every == 0
                 if evaluated or counters.env_steps >= total_steps:
-                    results = eval_and_save()
+                    result = eval_and_save()
                 if counters.env_steps < total_steps:
                     where = f"env step {counters.env_steps}"
                     stop.check(where, last, None if evaluated else save_mid_interval)
@@ -399,7 +440,7 @@ def train_online(
         bar.close()
         collector.shutdown()
         eval_env.close()
-    return results
+    return result
 
 
 def parse_baseline_args(
@@ -429,11 +470,7 @@ def baseline_main(
     """A baseline's CLI: exit 0 when done (``<prog>: final <metric> <value>``), 2 with one
     ``<prog>: error: ...`` line on a usage or data error."""
 
-    def run(kwargs: dict) -> str:
-        torch.set_num_threads(kwargs.pop("threads", 1))
-        results = train(**kwargs)
-        if results is None:
-            return f"{kwargs['run_dir']} has reached total_steps already"
+    def summary(results: dict) -> str:
         return f"final {results['metric']} {results['final']['metric']:.3f}"
 
     return run_main(
@@ -442,6 +479,16 @@ def baseline_main(
         usage=usage,
         doc=doc,
         parse=lambda args: parse_baseline_args(args, config_args, make_config),
-        run=run,
+        run=lambda kwargs: run_training(train, kwargs, summary),
         errors=(ValueError, FileNotFoundError, DatasetError),
     )
+
+
+def run_training(train: Callable, kwargs: dict, summary: Callable[[object], str]) -> str:
+    """``train(**kwargs)`` on ``kwargs.pop("threads", 1)`` threads; its one-line outcome
+    (``summary`` of its result, or that a resumed run had nothing left to do)."""
+    torch.set_num_threads(kwargs.pop("threads", 1))
+    result = train(**kwargs)
+    if result is None:
+        return f"{kwargs['run_dir']} has reached total_steps already"
+    return summary(result)
