@@ -21,7 +21,7 @@ import yaml
 from tensordict import TensorDict
 from torch import nn
 
-from torchrl_modip.baselines import make_replay_buffer, rlpd
+from torchrl_modip.baselines import dsrl, make_replay_buffer, parl, rlpd
 from torchrl_modip.baselines.online import parse_baseline_args
 from torchrl_modip.baselines.pretrained import load_pretrained_dp
 from torchrl_modip.collect import collect
@@ -269,6 +269,15 @@ def test_smoke_grid_writes_table_and_figure(minari_root, tmp_path, capsys):
     assert inits["modip-s0"] == inits["rlpd-s0"] == "none"
     assert inits["bc_continued-s0"] == inits["prior_mlp-s0"]
     assert inits["prior_mlp-s0"]["path"] == str(shared)
+    # A peer's run resumes on the DP it began with, one evaluation further.
+    for peer, entry in (("dsrl", dsrl), ("parl", parl)):
+        resumed = tmp_path / f"{peer}-resumed"
+        shutil.copytree(tmp_path / "grid" / f"{peer}-s0", resumed)
+        args = compare.command(compare.parse_grid([f"grid={path}"]), peer, 0)[3:]
+        args = [a for a in args if not a.startswith(("run_dir=", "total_steps="))]
+        assert entry.main([*args, f"run_dir={resumed}", "total_steps=60"]) == 0
+        history = json.loads((resumed / "results.json").read_text())["history"]
+        assert [h["env_steps"] for h in history] == [0, 20, 40, 60]
     mtimes = {r: (tmp_path / "grid" / r / "results.json").stat().st_mtime for r in runs}
     assert compare.main([f"grid={path}"]) == 0
     assert compare.main([f"grid={path}", "mode=report", "seeds=[0,1]"]) == 1  # s1 missing
