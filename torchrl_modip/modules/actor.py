@@ -45,8 +45,9 @@ class PolicyCondition(nn.Module):
     ``"latent"``: ``z``, the paper's ``ε_φ(a^k, k, h(s))`` (Eq. (4)).
     ``"latent+observation"``: ``[z, s]``, a departure from the paper. On hopper-medium data a
     DP cloned on the world model's latent alone never learned to hop (its score fell as BC
-    training went on), while one cloned on ``[z, s]`` matched the data (README, "The comparison
-    grid"). The latent is trained for the model's losses, not to keep what imitation needs.
+    training went on), while one cloned on ``[z, s]`` matched the data (docs/design.md, "What
+    the policy is conditioned on"). The latent is trained for the model's losses, not to keep
+    what imitation needs.
     The observation exists only at real states: with it, the policy cannot be sampled at
     imagined latents (``observation=None`` raises).
     """
@@ -220,7 +221,19 @@ def make_diffusion_actor(
 ) -> ProbabilisticActor:
     """A ``ProbabilisticActor`` over a new :class:`DiffusionChunkPolicy` (``policy_kwargs``:
     its ``chunk``, ``denoising_steps``, ``hidden``, ``blocks``, ``dropout``, ``emb_dim``,
-    with its defaults)."""
+    with its defaults).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_modip.modules import make_diffusion_actor
+        >>> actor = make_diffusion_actor(11, 3, chunk=4, denoising_steps=5, hidden=64)
+        >>> td = actor(TensorDict(observation=torch.randn(2, 11), batch_size=[2]))
+        >>> td["action"].shape, td["action_chunk"].shape  # the chunk's first action is executed
+        (torch.Size([2, 3]), torch.Size([2, 4, 3]))
+        >>> bool(td["action_chunk"].abs().max() <= 1)
+        True
+    """
     policy = DiffusionChunkPolicy(cond_dim, action_dim, **policy_kwargs)
     return make_chunk_actor(policy, in_key=in_key, spec=spec)
 
