@@ -59,7 +59,7 @@ from torchrl_modip.training.checkpoint import (
     set_rng_state,
 )
 from torchrl_modip.training.config import TaskConfig
-from torchrl_modip.training.evaluation import evaluate
+from torchrl_modip.training.evaluation import EvalEnvs, evaluate
 from torchrl_modip.training.outputs import write_results
 from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 
@@ -281,6 +281,8 @@ def train_online(
     if counters.env_steps >= total_steps:
         eval_env.close()
         return None
+    # batched evaluation: more envs, each prepared as the first, when an evaluation needs them
+    eval_envs = EvalEnvs(lambda: learner.prepare_env(make_task_env(task)), first=eval_env)
     # no default batch size: each learner samples the sizes it needs
     offline = make_offline_buffer(offline_data, None)
     online = make_replay_buffer(total_steps, None)
@@ -327,7 +329,7 @@ def train_online(
         eval_start = time.perf_counter()
         result = evaluate(
             learner.eval_policy,
-            eval_env,
+            eval_envs.get(task.eval_episodes),
             task.eval_episodes,
             sparse=task.sparse,
             max_steps=task.max_episode_steps,
@@ -389,7 +391,7 @@ def train_online(
         total_steps=total_steps,
         last=last,
         bar=bar,
-        eval_env=eval_env,
+        eval_env=eval_envs,
     )
 
 
@@ -407,7 +409,7 @@ def run_collection(
     total_steps: int,
     last: Path,
     bar: tqdm,
-    eval_env: EnvBase,
+    eval_env: EnvBase | EvalEnvs,
 ):
     """The collection loop of :func:`train_online` and of the behaviour trainer: each batch's
     transitions into ``buffer``, ``learn(new steps)``, ``eval_and_save()`` every ``eval_every``
