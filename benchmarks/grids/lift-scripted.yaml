@@ -18,6 +18,7 @@ eval_every: 2500
 # trained on the first step of each slice): pinned so that the grid finishes as it began.
 modip: [preset=quick, recipe=competent, optim.policy_step=first]
 # RLPD's 5k random warm-up would be the whole budget; 1k leaves it 4k steps of its own policy.
-rlpd: [utd=5, warmup=1000]
+# finished as it began: RLPD at UTD 5 with 0/1 rewards and 2x256 critics (its runs are kept)
+rlpd: [utd=5, warmup=1000, reward_offset=0, "critic_hidden=[256,256]"]
 # the kept re-reads ran their episodes one after another (evaluate num_envs=1)
 reread_num_envs: 1
