@@ -24,7 +24,7 @@ import time
 import numpy as np
 import torch
 
-from torchrl_modip.cli import parse_with_planner, positive_int, run_main
+from torchrl_modip.cli import positive_int, run_checkpoint_main
 from torchrl_modip.training import evaluate, load_agent, make_task_env
 from torchrl_modip.training.evaluation import EvalEnvs
 
@@ -131,13 +131,8 @@ def run(
 
 def main(argv=None) -> int:
     torch.set_num_threads(1)
-    return run_main(
-        "planner_vs_prior",
-        argv,
-        usage=USAGE,
-        doc=__doc__,
-        parse=lambda argv: parse_with_planner(argv, _ARGS, ("checkpoint",)),
-        run=lambda k: run(**k),
+    return run_checkpoint_main(
+        "planner_vs_prior", argv, usage=USAGE, doc=__doc__, types=_ARGS, run=run
     )
 
 

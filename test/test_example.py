@@ -234,6 +234,31 @@ def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(
     assert diagnose_planner.main([ckpt, "visit=nope"]) == 2
 
 
+def test_planner_vs_prior_pairs_the_planner_with_the_dp_on_the_same_seeds(
+    pretrained_checkpoint, capsys, tmp_path
+):
+    """benchmarks/planner_vs_prior.py: every variant on the DP alone's reset seeds, the command
+    line's planner settings under each variant's own; per-episode numbers kept."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import planner_vs_prior
+
+    out = tmp_path / "step0.json"
+    args = [pretrained_checkpoint, "episodes=3", "variants=uniform_draw,sample_norm_fallback"]
+    assert planner_vs_prior.main([*args, f"out={out}", "planner.prior_fallback=1e9"]) == 0
+    report = json.loads(out.read_text())
+    results = report["results"]
+    assert set(results) == {"dp", "uniform_draw", "sample_norm_fallback"}
+    assert report["num_envs"] == 3 and all(len(r["returns"]) == 3 for r in results.values())
+    # the command line's planner settings hold where a variant does not set its own
+    assert results["uniform_draw"]["prior_fallback_rate"] == 1.0
+    assert results["sample_norm_fallback"]["settings"]["planner.prior_fallback"] == 1.0
+    assert 0.0 <= results["sample_norm_fallback"]["prior_fallback_rate"] <= 1.0
+    assert results["uniform_draw"]["settings"]["planner.num_elites"] > 1
+    table = capsys.readouterr().out
+    assert "| DP alone |" in table and "| sample_norm_fallback |" in table
+    assert planner_vs_prior.main([pretrained_checkpoint, "variants=nope"]) == 2
+
+
 def test_within_state_correlation_is_not_the_pooled_one():
     """Within each state the estimate follows the target, across states the levels oppose:
     the pooled Pearson is negative, the within-state one (what ranking needs) is 1."""

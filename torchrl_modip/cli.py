@@ -107,3 +107,24 @@ def run_main(
         return 2
     print(json.dumps(message) if isinstance(message, dict) else f"{prog}: {message}")
     return 0
+
+
+def run_checkpoint_main(
+    prog: str,
+    argv: Sequence[str] | None,
+    *,
+    usage: str,
+    doc: str,
+    types: Mapping[str, Callable[[str], object]],
+    run: Callable[..., dict],
+) -> int:
+    """:func:`run_main` for a command on ``checkpoint=<path>`` that also takes
+    ``planner.<setting>=<value>``: ``run(**kwargs)`` on :func:`parse_with_planner`'s result."""
+    return run_main(
+        prog,
+        argv,
+        usage=usage,
+        doc=doc,
+        parse=lambda args: parse_with_planner(args, types, ("checkpoint",)),
+        run=lambda kwargs: run(**kwargs),
+    )

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from torchrl_modip.cli import parse_with_planner, positive_int, run_main
+from torchrl_modip.cli import positive_int, run_checkpoint_main
 from torchrl_modip.diagnose import pearson, spearman
 from torchrl_modip.envs import make_gym_env, task_info
 from torchrl_modip.modules import get_chunk_policy
@@ -357,13 +357,8 @@ def run(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_main(
-        "diagnose_planner",
-        argv,
-        usage=USAGE,
-        doc=__doc__,
-        parse=lambda argv: parse_with_planner(argv, _ARGS, ("checkpoint",)),
-        run=lambda k: run(**k),
+    return run_checkpoint_main(
+        "diagnose_planner", argv, usage=USAGE, doc=__doc__, types=_ARGS, run=run
     )
 
 
