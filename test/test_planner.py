@@ -254,8 +254,11 @@ class DisagreeingCritic:
         zero = z.new_zeros(z.shape[0], 1)
         return torch.stack([zero, zero + self.gap])
 
+    def reduce_heads(self, v):
+        return v.min(0).values
+
     def value(self, z):
-        return self.v(z).min(0).values
+        return self.reduce_heads(self.v(z))
 
 
 _VALUES = torch.tensor([-0.5, 0.0, 0.5, 1.0])  # candidates' constant first action dimension

@@ -87,7 +87,10 @@ class Critic(TensorDictModuleBase):
 
     def value(self, z: Tensor) -> Tensor:
         """Terminal state value ``[..., 1]``: min (default) or mean of the two V heads."""
-        v = self.v(z)
+        return self.reduce_heads(self.v(z))
+
+    def reduce_heads(self, v: Tensor) -> Tensor:
+        """:meth:`value` from both heads' values ``v`` ``[2, ...]`` (computed elsewhere)."""
         return v.min(0).values if self.value_reduce == "min" else v.mean(0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

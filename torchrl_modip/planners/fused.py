@@ -237,8 +237,7 @@ class FusedLatentRollout:
         return torch.stack(rewards), z
 
     def value(self, z: Tensor) -> Tensor:
-        v = self.head_values(z)
-        return v.min(0).values if self.critic.value_reduce == "min" else v.mean(0)
+        return self.critic.reduce_heads(self.head_values(z))
 
     def head_values(self, z: Tensor) -> Tensor:
         """Both V heads stacked, ``[2, R, 1]`` float32 (``Critic.v``)."""

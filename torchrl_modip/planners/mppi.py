@@ -152,7 +152,8 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         pessimism: ``None``: the critic's own terminal ``value(z)`` (the min of the two V
             heads for :class:`~torchrl_modip.modules.Critic`). A number ``k``: the terminal is
             ``mean(V1, V2) - k * |V1 - V2| / 2`` (``k = 1`` is the min, ``0`` the mean); needs a
-            critic with both heads (``v(z) -> [2, ..., 1]``).
+            critic with both heads (``v(z) -> [2, ..., 1]`` and ``reduce_heads``, as
+            :class:`~torchrl_modip.modules.Critic`).
         prior_fallback: ``None``: off. A number ``kappa``: act with the prior's first draw (an
             unranked DP sample, what the DP alone would do) wherever the top-scored candidate's
             margin over the state's median score is at most ``kappa`` times its uncertainty
@@ -258,10 +259,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
                     f"'q', got horizon={horizon}, terminal={terminal!r}"
                 )
         needs_heads = pessimism is not None or prior_fallback is not None
-        if needs_heads and (terminal != "value" or not hasattr(critic, "v")):
+        if needs_heads and (terminal != "value" or not hasattr(critic, "reduce_heads")):
             raise ValueError(
                 "pessimism and prior_fallback read both V heads: they need terminal='value' and "
-                f"a critic with v(z) (a Critic), got terminal={terminal!r}, {type(critic).__name__}"
+                f"a critic with v(z) and reduce_heads (a Critic), got terminal={terminal!r}, "
+                f"{type(critic).__name__}"
             )
         if prior_fallback is not None and prior is None:
             raise ValueError("prior_fallback acts with a prior draw: it needs a prior")
@@ -547,11 +549,10 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             if self._needs_heads:
                 heads = self._heads(z).squeeze(-1).float()  # [2, R]
                 half_range = (heads[0] - heads[1]).abs() / 2
-                value = (
-                    self._value(z).squeeze(-1).float()
-                    if self.pessimism is None
-                    else (heads.mean(0) - self.pessimism * half_range)
-                )
+                if self.pessimism is None:  # the critic's own terminal, from the heads at hand
+                    value = self.critic.reduce_heads(heads)
+                else:
+                    value = heads.mean(0) - self.pessimism * half_range
                 half_range = end * half_range
             else:
                 value = self._value(z).squeeze(-1).float()
