@@ -42,6 +42,14 @@ VARIANTS: dict[str, dict[str, object]] = {
     "sample_norm_fallback_pess2": {"planner.readout": "sample", "planner.score_norm": True,
                                    "planner.temperature": 0.5, "planner.prior_fallback": 1.0,
                                    "planner.pessimism": 2.0},
+    # the checkpoint's planner, and sample_norm, ignoring a termination head
+    "saved_no_termination": {"planner.termination": False},
+    "sample_norm_no_termination": {"planner.readout": "sample", "planner.score_norm": True,
+                                   "planner.temperature": 0.5, "planner.termination": False},
+    # sample_norm among 4 DP draws instead of 16: a smaller winner's curse, less choice
+    "sample_norm_n4": {"planner.readout": "sample", "planner.score_norm": True,
+                       "planner.temperature": 0.5, "planner.num_samples": 4,
+                       "planner.num_prior_samples": 4, "planner.num_elites": 4},
     # every proposal an elite, uniform weights, one executed: the DP alone by construction
     "uniform_draw": {"planner.readout": "sample", "planner.temperature": 1e-9,
                      "planner.num_elites": "num_samples"},

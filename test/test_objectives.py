@@ -302,6 +302,55 @@ def test_modip_sparse_reward_is_bce_on_scaled_reward():
     torch.testing.assert_close(out["loss_reward"], 0.5 * bce)
 
 
+def _terminating_models() -> tuple[LatentWorldModel, Critic]:
+    world_model = LatentWorldModel(
+        OBS, ACT, latent_dim=LATENT, enc_dim=MLP, mlp_dim=MLP, termination=True
+    )
+    return _perturb_(world_model), _perturb_(Critic(LATENT, ACT, mlp_dim=MLP))
+
+
+def test_modip_termination_loss_by_hand_and_what_it_trains():
+    """With a termination head: BCE of ``terminated`` from the unrolled latent ``zhat_{t+1}``,
+    training the encoder, the dynamics and the head only."""
+    world_model, critic = _terminating_models()
+    loss = MODIPLoss(world_model, critic, termination_coef=2.0)
+    terminated = torch.rand(B, 1, 1) < 0.5
+    td = _slice(horizon=1, terminated=terminated)
+    out = loss(td)
+    assert set(out.keys()) == set(loss.out_keys) and "loss_termination" in loss.out_keys
+    z_next = world_model.next(world_model.encode(td["observation"][:, 0]), td["action"][:, 0])
+    bce = nn.functional.binary_cross_entropy_with_logits(
+        world_model.termination_logits(z_next), terminated[:, 0].float()
+    )
+    torch.testing.assert_close(out["loss_termination"], 2.0 * bce)
+    grads = _grads_by_group(loss, out["loss_termination"])
+    for group, norms in grads.items():
+        trained = group in {"encoder", "dynamics", "termination_head"}
+        assert all((n > 0) == trained for n in norms), group
+    assert "loss_termination" not in MODIPLoss(*_models())(td).keys()
+
+
+def test_termination_head_learns_which_steps_end_the_episode():
+    """Steps whose action's first coordinate exceeds 0.5 terminate: after a short fit the head
+    predicts them one imagined step ahead (``terminates``), and not the others."""
+    torch.manual_seed(0)
+    world_model, critic = _terminating_models()
+    loss = MODIPLoss(world_model, critic)
+    optim = torch.optim.Adam(loss.parameters(), lr=3e-3)
+    for _ in range(300):
+        td = _slice(batch=64, horizon=2)
+        td["action"] = torch.rand(64, 2, ACT) * 2 - 1
+        td["next", "terminated"] = td["action"][..., :1] > 0.5
+        optim.zero_grad()
+        loss(td)["loss_termination"].backward()
+        optim.step()
+    obs, action = torch.randn(512, OBS), torch.rand(512, ACT) * 2 - 1
+    with torch.no_grad():
+        predicted = world_model.terminates(world_model.next(world_model.encode(obs), action))
+    ends = action[:, 0] > 0.5
+    assert predicted[ends].float().mean() > 0.9 and predicted[~ends].float().mean() < 0.1
+
+
 def test_modip_rollout_weights_and_normalisation():
     """With lambda_roll = 0 only step 0 counts, divided by T (TD-MPC2's normalisation)."""
     world_model, critic = _models()

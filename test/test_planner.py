@@ -608,12 +608,52 @@ def test_fused_evaluator_matches_modules_and_follows_updates(sparse_reward):
     with torch.no_grad():
         for _ in range(2):
             rewards, z_end, value = _protocol_rollout(wm, critic, z, actions)
-            fused_rewards, fused_z = fused.rollout(z, actions)
+            fused_rewards, fused_z, alive = fused.rollout(z, actions)
+            assert alive is None  # no termination head
             torch.testing.assert_close(fused_rewards, rewards, atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(fused_z, z_end, atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(fused.value(fused_z), value, atol=1e-5, rtol=1e-5)
             wm.dynamics[1].weight.mul_(1.5)  # a training step: the evaluator sees it
             critic.v_nets[0][0].bias.add_(0.3)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+@pytest.mark.parametrize("terminal", ["value", "q"])
+def test_termination_head_ends_imagined_rewards_and_values(fused, terminal):
+    """A rollout earns the reward of the step that reaches a predicted termination and nothing
+    after it (no later reward, no terminal value); a head that never fires changes nothing, and
+    ``termination=False`` ignores the head."""
+    wm, critic, prior = _small_modules()
+    torch.manual_seed(0)
+    with_head = LatentWorldModel(17, 6, latent_dim=10, enc_dim=32, mlp_dim=32, termination=True)
+    missing, _ = with_head.load_state_dict(wm.state_dict(), strict=False)  # same model + head
+    assert all(key.startswith("termination_head.") for key in missing)
+    spec = Bounded(-1.0, 1.0, shape=(6,))
+
+    def scores(model, bias, **kwargs):
+        if model.termination_head is not None:
+            with torch.no_grad():
+                model.termination_head[-1].weight.zero_()
+                model.termination_head[-1].bias.fill_(bias)
+        planner = DPGuidedMPPIPlanner(
+            model, critic, spec, prior=prior, terminal=terminal, fused=fused, **kwargs
+        )
+        torch.manual_seed(3)  # the "q" terminal samples the prior
+        generator = torch.Generator().manual_seed(1)
+        obs = torch.randn(5, 17, generator=generator)
+        seqs = torch.rand(5, 3, 4, 6, generator=generator) * 2 - 1
+        return planner.score(obs, seqs), obs, seqs
+
+    plain, obs, seqs = scores(wm, 0.0)
+    never, _, _ = scores(with_head, -10.0)
+    ignored, _, _ = scores(with_head, 10.0, termination=False)
+    always, _, _ = scores(with_head, 10.0)
+    torch.testing.assert_close(never, plain)
+    torch.testing.assert_close(ignored, plain)
+    with torch.no_grad():  # the first step's reward only
+        z = wm.encode(obs).repeat_interleave(3, dim=0)
+        first = wm.reward(z, seqs.reshape(15, 4, 6)[:, 0]).view(5, 3)
+    torch.testing.assert_close(always, first)
 
 
 def test_bfloat16_keeps_rewards_and_values_in_float32():

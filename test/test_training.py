@@ -21,7 +21,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
-from torchrl_modip.envs import TASKS
+from torchrl_modip.envs import TASKS, task_info
 from torchrl_modip.evaluate import parse_args as evaluate_args
 from torchrl_modip.evaluate import run as evaluate_run
 from torchrl_modip.modules import GaussianChunkPolicy, get_chunk_policy
@@ -50,6 +50,8 @@ from torchrl_modip.training.config import PlannerConfig, TaskConfig
 from torchrl_modip.training.setup import make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
 def compose_cfg(*overrides: str) -> TrainConfig:
     with initialize_config_dir(str(CONFIG_DIR), version_base=None):
         cfg = compose("config", overrides=list(overrides))
@@ -205,6 +207,29 @@ def test_config_of_an_earlier_version_still_loads():
     del old["optim"]["policy_step"]
     assert TrainConfig.from_checkpoint(old).optim.policy_step == "first"
     assert TrainConfig.from_dict(old).optim.policy_step == "any"
+    old = TrainConfig().to_dict()  # before model.termination: no termination head
+    del old["model"]["termination"]
+    assert TrainConfig.from_checkpoint(old).model.termination is False
+    assert TrainConfig.from_dict(old).model.termination is None
+
+
+@pytest.mark.parametrize(
+    "task, setting, head",
+    [
+        ("hopper", None, True),
+        ("halfcheetah", None, False),
+        ("lift", None, False),
+        ("hopper", False, False),
+        ("halfcheetah", True, True),
+    ],
+)
+def test_termination_head_where_the_task_fails_by_terminating(task, setting, head):
+    """``model.termination=null`` builds the head for tasks that end on a failure (a fact of
+    the task); an explicit setting overrides it."""
+    cfg = TrainConfig.from_dict({"task": {"name": task}, "model": {"termination": setting}})
+    info = task_info(task)
+    agent = MODIPAgent(cfg, sum(n for _, n in info.obs_layout), 3)
+    assert (agent.world_model.termination_head is not None) == head
 
 
 # ---------------------------------------------------------------------------- schedules
@@ -455,7 +480,7 @@ def test_fused_planner_sees_every_optimizer_step(minari_root, tmp_path):
     actions = torch.rand(1, 8, trainer.agent.action_dim) * 2 - 1
     for _ in range(3):
         with torch.no_grad():
-            rewards, _ = fused.rollout(z, actions)
+            rewards, _, _ = fused.rollout(z, actions)
             torch.testing.assert_close(rewards[0], wm.reward(z, actions[0]).squeeze(-1))
         trainer._online_update()
 
@@ -473,7 +498,7 @@ def test_compiled_bfloat16_planner_follows_training(minari_root, tmp_path):
     actions = torch.rand(cfg.planner.horizon, 32, trainer.agent.action_dim) * 2 - 1
     with torch.no_grad():
         for _ in range(2):  # as trained, then after an update of the reward head
-            rewards, z_end = fused.rollout(z, actions)
+            rewards, z_end, _ = fused.rollout(z, actions)
             zk = z
             for reward, a in zip(rewards, actions):
                 expected = wm.reward(zk, a).squeeze(-1)

@@ -13,7 +13,9 @@ compares ``min_j V_j(h(s))`` (the planner's terminal value) and ``Q(h(s), a)`` w
 discounted Monte-Carlo return of the rest of the episode. States whose episode was truncated
 (not terminated) within ``log(0.05) / log(gamma)`` steps are left out: their return misses a
 tail worth more than 5 %. Prints one JSON line: the counts, the means and the rank (Spearman)
-and linear (Pearson) correlations.
+and linear (Pearson) correlations. With a termination head, also how often it predicts the
+termination one imagined step ahead (``next(h(s), a)``) at every terminal step of the data
+(``recall``) and at the sampled states that did not terminate (``false_alarm``).
 """
 
 from __future__ import annotations
@@ -105,7 +107,7 @@ def run(checkpoint: str, *, states: int = 20_000, seed: int = 0, device: str = "
     value = agent.critic.value(z).squeeze(-1).double().cpu().numpy()
     q = agent.critic.q(z, steps["action"].to(device)).squeeze(-1).double().cpu().numpy()
     target = returns[idx]
-    return {
+    summary = {
         "checkpoint": str(checkpoint),
         "dataset": cfg.task.dataset,
         "states": len(idx),
@@ -114,6 +116,26 @@ def run(checkpoint: str, *, states: int = 20_000, seed: int = 0, device: str = "
         "value": _correlations(target, value),
         "q": _correlations(target, q),
     }
+    if agent.world_model.termination_head is not None:
+        summary["termination"] = _termination_rates(agent.world_model, data, idx, device)
+    return summary
+
+
+def _termination_rates(world_model, data, idx: np.ndarray, device: str) -> dict[str, float]:
+    """The termination head one imagined step ahead, at the terminal steps and the others."""
+    terminated = data["next", "terminated"].reshape(-1).numpy()
+    ends, others = np.flatnonzero(terminated), idx[~terminated[idx]]
+
+    def rate(rows: np.ndarray) -> float:
+        if len(rows) == 0:
+            return float("nan")
+        steps = data[torch.as_tensor(rows)]
+        z = world_model.encode(steps["observation"].to(device))
+        return float(
+            world_model.terminates(world_model.next(z, steps["action"].to(device))).float().mean()
+        )
+
+    return {"terminal_steps": len(ends), "recall": rate(ends), "false_alarm": rate(others)}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

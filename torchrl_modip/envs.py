@@ -83,6 +83,10 @@ class TaskInfo:
     ``obs_layout`` names the pieces of the observation vector in order, as keys of the source
     data: Minari's observation entry for MuJoCo/kitchen, Robomimic's ``obs/<key>`` groups for
     robosuite. ``subtasks`` is the kitchen target-task list (empty elsewhere).
+    ``fails_by_termination``: the env ends an episode on a failure state (Hopper and Walker2d
+    fall), so the world model learns a termination head (``model.termination``); robosuite's
+    episodes end on success instead, where an imagined continuation keeps earning the success
+    reward and ranks the same.
     """
 
     name: str
@@ -94,6 +98,7 @@ class TaskInfo:
     default_dataset: str
     obs_layout: tuple[tuple[str, int], ...]
     subtasks: tuple[str, ...] = ()
+    fails_by_termination: bool = False
 
     @property
     def reward_max(self) -> float:
@@ -126,7 +131,7 @@ _ROBOSUITE_ENVS = {
 _ROBOMIMIC_HORIZON = 400  # robomimic DATASET_REGISTRY horizon for the lift/can/square ph data
 
 
-def _mujoco(name: str, env_id: str, obs_dim: int) -> TaskInfo:
+def _mujoco(name: str, env_id: str, obs_dim: int, falls: bool = False) -> TaskInfo:
     return TaskInfo(
         name=name,
         suite="mujoco",
@@ -136,6 +141,7 @@ def _mujoco(name: str, env_id: str, obs_dim: int) -> TaskInfo:
         dataset_kind="minari",
         default_dataset=f"mujoco/{name}/medium-v0",
         obs_layout=(("observation", obs_dim),),
+        fails_by_termination=falls,
     )
 
 
@@ -177,8 +183,8 @@ TASKS: dict[str, TaskInfo] = {
     t.name: t
     for t in (
         _mujoco("halfcheetah", "HalfCheetah-v5", 17),
-        _mujoco("hopper", "Hopper-v5", 11),
-        _mujoco("walker2d", "Walker2d-v5", 17),
+        _mujoco("hopper", "Hopper-v5", 11, falls=True),
+        _mujoco("walker2d", "Walker2d-v5", 17, falls=True),
         _kitchen("complete", _KITCHEN_SLIDER, 280),
         _kitchen("partial", _KITCHEN_SLIDER, 450),
         _kitchen("mixed", _KITCHEN_BURNER, 450),

@@ -1,4 +1,5 @@
-"""TOLD-style latent world model: encoder h_η, latent dynamics f_θ, reward model R_ξ (Sec. 4.3)."""
+"""TOLD-style latent world model: encoder h_η, latent dynamics f_θ, reward model R_ξ (Sec. 4.3),
+and for tasks that end on a failure an optional termination head (TD-MPC2's)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,11 @@ class LatentWorldModel(TensorDictModuleBase):
     target subtasks). The head's output is a logit of ``r / reward_max``, and :meth:`reward`
     returns ``reward_max * sigmoid(logit)``, on the env's scale, so the planner adds predicted
     rewards to a terminal V trained on the same rewards.
+
+    ``termination=True`` adds TD-MPC2's termination head ``z' -> logit P(terminated)``
+    (``latent -> 512 -> 512 -> 1``), for tasks whose episodes end on a failure (Hopper and
+    Walker2d fall): the planner stops adding rewards and the terminal value of an imagined
+    rollout once it predicts a termination (:meth:`terminates`). The paper's model has none.
 
     As a TensorDict module, ``forward`` reads ``"observation"`` and writes ``"latent"`` (so it
     composes in a ``TensorDictSequential``, e.g. in front of a latent-conditioned actor).
@@ -61,6 +67,7 @@ class LatentWorldModel(TensorDictModuleBase):
         mlp_dim: int = 512,
         simnorm_dim: int = 5,
         reward_max: float = 1.0,
+        termination: bool = False,
     ):
         super().__init__()
         if latent_dim % simnorm_dim:
@@ -75,6 +82,7 @@ class LatentWorldModel(TensorDictModuleBase):
         self.dynamics = mlp(za, [mlp_dim, mlp_dim], latent_dim, out_act=SimNorm(simnorm_dim))
         self.reward_head = mlp(za, [mlp_dim, mlp_dim], 1)
         zero_init_(self.reward_head[-1])
+        self.termination_head = mlp(latent_dim, [mlp_dim, mlp_dim], 1) if termination else None
 
     def encode(self, obs: Tensor) -> Tensor:
         """z = h_η(s): ``[..., obs_dim] -> [..., latent_dim]``."""
@@ -100,6 +108,14 @@ class LatentWorldModel(TensorDictModuleBase):
         """``(next(z, a), reward(z, a))`` sharing one ``[z, a]`` concatenation (for planners)."""
         za = torch.cat([z, a], dim=-1)
         return self.dynamics(za), self.to_reward(self.reward_head(za))
+
+    def termination_logits(self, z: Tensor) -> Tensor:
+        """Logit ``[..., 1]`` that the step which reached latent ``z`` ended the episode."""
+        return self.termination_head(z)
+
+    def terminates(self, z: Tensor) -> Tensor:
+        """``[...]`` bool: a termination is predicted at ``z`` (P > 0.5, TD-MPC2's rule)."""
+        return self.termination_logits(z).squeeze(-1) > 0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs = require_key(

@@ -92,6 +92,18 @@ def _n_step_target(
     return torch.stack(targets, 1)
 
 
+_OUT_KEYS = [
+    "loss_consistency",
+    "loss_reward",
+    "loss_q",
+    "loss_value",
+    "td_target",
+    "q",
+    "value",
+    "advantage",
+]
+
+
 class MODIPLoss(LossModule):
     r"""World-model + critic loss of MODIP, Eq. (3).
 
@@ -106,6 +118,8 @@ class MODIPLoss(LossModule):
         consistency_coef, reward_coef, value_coef: ``lambda_cons, lambda_rew, lambda_value`` of
             Eq. (3). Every ``loss_*`` entry of the output is already multiplied by its
             coefficient, so ``sum(loss_*)`` (:meth:`total`) is Eq. (3).
+        termination_coef: weight of ``loss_termination``, present only when the world model has
+            a termination head (TD-MPC2's ``termination_coef``, 1).
         rho, rho_means, indicator_vs: App. D's "gradient reduction varrho" and which reading of
             Eqs. (13)–(14) applies it (see :func:`value_advantage_loss`; the defaults follow
             AFU's code: ``rho = 0.8`` of V's gradient is kept, the indicator compares with ``y``).
@@ -138,6 +152,9 @@ class MODIPLoss(LossModule):
       subtasks on kitchen), whose prediction ``world_model.reward = r_max * sigmoid`` is on the
       env's scale. The TD target uses the same ``r`` and the planner the same ``reward``, so
       rewards and the terminal V add on one scale.
+    * ``loss_termination`` (TD-MPC2's; only with a termination head) -> encoder + dynamics +
+      termination head: BCE-with-logits of ``terminated`` from the unrolled latents
+      ``zhat_{t+1}``, the latents the planner reads it at.
     * ``loss_q`` (Eq. (10)) -> Q net + encoder. Following the paper's ``Q(h_eta(s), a)``, Q sees
       the *encoded* states ``h(s_t)`` of the slice, not the unrolled latents TD-MPC2 uses;
       the gradient reaches the online encoder, as in TD-MPC2.
@@ -209,16 +226,7 @@ class MODIPLoss(LossModule):
     critic_params: TensorDictParams
     target_critic_params: TensorDictParams
 
-    out_keys = [
-        "loss_consistency",
-        "loss_reward",
-        "loss_q",
-        "loss_value",
-        "td_target",
-        "q",
-        "value",
-        "advantage",
-    ]
+    out_keys = _OUT_KEYS
 
     def __init__(
         self,
@@ -230,6 +238,7 @@ class MODIPLoss(LossModule):
         consistency_coef: float = 4.0,
         reward_coef: float = 0.5,
         value_coef: float = 0.1,
+        termination_coef: float = 1.0,
         rho: float = 0.8,
         rho_means: str = "kept",
         indicator_vs: str = "target",
@@ -250,6 +259,9 @@ class MODIPLoss(LossModule):
         self.consistency_coef = consistency_coef
         self.reward_coef = reward_coef
         self.value_coef = value_coef
+        self.termination_coef = termination_coef
+        if world_model.termination_head is not None:
+            self.out_keys = ["loss_termination", *_OUT_KEYS]
         self.rho = rho
         self.rho_means, self.indicator_vs = rho_means, indicator_vs
         _check_reading(rho, rho_means, indicator_vs)
@@ -339,6 +351,11 @@ class MODIPLoss(LossModule):
                 )
             else:
                 reward_err = (wm.reward(zhat[:, :-1], action) - reward) ** 2
+            term_err = None
+            if wm.termination_head is not None:
+                term_err = F.binary_cross_entropy_with_logits(
+                    wm.termination_logits(zhat[:, 1:]), terminated.to(z.dtype), reduction="none"
+                )
 
         weights = self._step_weights(horizon, z)
         # Eq. (7): consistency of the unrolled latents with the EMA-encoded next states
@@ -366,8 +383,14 @@ class MODIPLoss(LossModule):
         )
         loss_value = (va.mean((0, 1, 3)) * weights).sum()
 
+        extra = {}
+        if term_err is not None:
+            extra["loss_termination"] = (
+                self.termination_coef * (term_err.mean((0, 2)) * weights).sum()
+            )
         return TensorDict(
             {
+                **extra,
                 "loss_consistency": self.consistency_coef * loss_consistency,
                 "loss_reward": self.reward_coef * loss_reward,
                 "loss_q": self.value_coef * loss_q,

@@ -175,15 +175,21 @@ class FusedLatentRollout:
     """The planner's rollout and terminal V for a LatentWorldModel and Critic, in few large ops.
 
     ``rollout(z, actions)`` with ``z [R, L]`` and time-major ``actions [H, R, A]`` returns the
-    per-step rewards ``[H, R]`` (float32) and the final latent; ``value(z)`` is
+    per-step rewards ``[H, R]`` (float32), the final latent and, when the world model has a
+    termination head and ``termination`` is on, ``[R]`` 1 where no termination was predicted
+    (rewards after a predicted termination are 0; else ``None``); ``value(z)`` is
     ``critic.value(z)``. ``dtype`` is the compute precision (float32 or bfloat16);
     ``compile=True`` compiles one imagined step and the value (small graphs: quick to compile,
     and nothing to fuse across steps, whose boundaries are matmuls). Use :meth:`maybe` to build
     one only for module classes it knows.
     """
 
-    def __init__(self, world_model, critic, *, dtype=torch.float32, compile=False):
+    def __init__(
+        self, world_model, critic, *, dtype=torch.float32, compile=False, termination=True
+    ):
         self.world_model, self.critic, self.dtype = world_model, critic, dtype
+        # evaluated by the module itself: one small head per step, outside the fused pair
+        self.termination = termination and world_model.termination_head is not None
         self.latent_dim = world_model.latent_dim
         self.model_heads = _HeadStack([world_model.dynamics, world_model.reward_head])
         if self.model_heads.stack_last:
@@ -229,12 +235,16 @@ class FusedLatentRollout:
             self._cache_key = key
         return self._weights
 
-    def rollout(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
+    def rollout(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
         weights, z, rewards = self._gathered()[0], z.to(self.dtype), []
+        alive = z.new_ones(z.shape[0], dtype=torch.float32) if self.termination else None
         for a in actions.to(self.dtype):
             z, reward = self._step_fn(z, a, weights)
+            if alive is not None:
+                reward = reward * alive
+                alive = alive * ~self.world_model.terminates(z.float())
             rewards.append(reward)
-        return torch.stack(rewards), z
+        return torch.stack(rewards), z, alive
 
     def value(self, z: Tensor) -> Tensor:
         return self.critic.reduce_heads(self.head_values(z))

@@ -124,7 +124,9 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
 
     Args:
         world_model: offers ``encode(obs)``, ``next(z, a)``, ``reward(z, a)``; a fused
-            ``next_and_reward(z, a) -> (z', r)`` is used when present. Any object works.
+            ``next_and_reward(z, a) -> (z', r)`` is used when present, and a
+            ``termination_head`` with ``terminates(z) -> bool [...]`` (see ``termination``).
+            Any object works.
         critic: offers ``value(z) -> [..., 1]`` (terminal ``"value"``) and/or ``q(z, a)``
             (terminal ``"q"``). Unused (may be ``None``) for terminal ``"none"``.
         action_spec: the env's action spec (a leaf, or a Composite holding ``action_key``; batch
@@ -159,6 +161,10 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             margin over the state's median score is at most ``kappa`` times its uncertainty
             (``gamma^H |V1 - V2| / 2`` at its terminal latent): a ranking the critic's own heads
             do not agree on is not acted on. Needs a prior, terminal ``"value"`` and both heads.
+        termination: when the world model has a termination head, an imagined rollout earns no
+            reward and no terminal value after the first latent at which it predicts a
+            termination (TD-MPC2's ``_estimate_value`` for episodic tasks); ``False`` ignores
+            the head (the paper's Eq. (6)).
         min_std, max_std: clamp of the Gaussian std (TD-MPC2: 0.05, 2).
         gamma: discount of Eq. (6).
         terminal: ``"value"`` (V(z_H), Eq. (6)), ``"q"`` (Q(z_H, pi(z_H)) with the prior sampled
@@ -230,6 +236,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         score_norm: bool = False,
         pessimism: float | None = None,
         prior_fallback: float | None = None,
+        termination: bool = True,
         min_std: float = 0.05,
         max_std: float = 2.0,
         gamma: float = 0.99,
@@ -284,6 +291,9 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         self.temperature, self.gamma = temperature, gamma
         self.score_norm, self.pessimism, self.prior_fallback = score_norm, pessimism, prior_fallback
         self._needs_heads = needs_heads
+        self.termination = termination
+        has_head = getattr(world_model, "termination_head", None) is not None
+        self._terminates = world_model.terminates if termination and has_head else None
         self.min_std, self.max_std = min_std, max_std
         self.terminal, self.readout, self.policy_only = terminal, readout, policy_only
         self.exploration_std, self.amp_dtype = exploration_std, amp_dtype
@@ -301,7 +311,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         self._fused = None
         if compile if fused is None else fused:  # default: fused exactly when compiling
             self._fused = FusedLatentRollout.maybe(
-                world_model, critic, dtype=amp_dtype or torch.float32, compile=compile
+                world_model,
+                critic,
+                dtype=amp_dtype or torch.float32,
+                compile=compile,
+                termination=termination,
             )
         self._compile = compile
         self._bind_evaluators()
@@ -425,6 +439,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         scores = z.new_empty(batch, n, dtype=torch.float32)  # Eq. (6) without a "q" terminal
         z_end = z.new_empty(batch, n, z.shape[-1])  # z_H per candidate, for a "q" terminal
         spread = z.new_zeros(batch, n, dtype=torch.float32)  # gamma^H |V1 - V2| / 2
+        alive = z.new_ones(batch, n, dtype=torch.float32)  # no termination predicted before z_H
         if n_prior:
             actions[:, :, :n_prior] = self._prior_sequences(z, cond, n_prior)
         warm_start, std = mean, torch.full_like(mean, self.max_std)
@@ -442,9 +457,14 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             new = slice(0 if i == 0 else n_prior, n)
             if new.start < n:
                 self._imagine_into(
-                    scores[:, new], z_end[:, new], spread[:, new], z, actions[:, :, new]
+                    scores[:, new],
+                    z_end[:, new],
+                    spread[:, new],
+                    alive[:, new],
+                    z,
+                    actions[:, :, new],
                 )
-            returns = self._add_q_terminal(scores, z_end)
+            returns = self._add_q_terminal(scores, z_end, alive)
             finite = returns.isfinite()
             failed |= ~finite.any(dim=1)
             returns = returns.masked_fill(~finite, -torch.inf)  # non-finite: worst score
@@ -490,20 +510,29 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         return elites.gather(2, idx.view(1, batch, 1, 1).expand(horizon, batch, 1, adim))[:, :, 0]
 
     def _imagine_into(
-        self, scores: Tensor, z_end: Tensor, spread: Tensor, z: Tensor, actions: Tensor
+        self,
+        scores: Tensor,
+        z_end: Tensor,
+        spread: Tensor,
+        alive: Tensor,
+        z: Tensor,
+        actions: Tensor,
     ) -> None:
         """Imagine candidates ``actions [H, B, n, A]`` from latents ``z [B, L]``; write their
-        scores without a "q" terminal to ``scores [B, n]``, their ``z_H`` to ``z_end`` and
-        their terminal heads' disagreement to ``spread`` (when the planner reads both heads)."""
+        scores without a "q" terminal to ``scores [B, n]``, their ``z_H`` to ``z_end``, their
+        terminal heads' disagreement to ``spread`` (when the planner reads both heads) and
+        whether no termination was predicted to ``alive`` (with a termination head)."""
         horizon, batch, n, adim = actions.shape
         rows = z.repeat_interleave(n, dim=0)  # candidate rows [B * n, L]
-        ret, z_h, half_range = self._imagine_with_spread(
+        ret, z_h, half_range, live = self._imagine_with_spread(
             rows, actions.reshape(horizon, batch * n, adim)
         )
         scores.copy_(ret.view(batch, n))
         z_end.copy_(z_h.view(batch, n, -1))
         if half_range is not None:
             spread.copy_(half_range.view(batch, n))
+        if live is not None:
+            alive.copy_(live.view(batch, n))
 
     @torch.no_grad()
     def score(self, obs: Tensor, candidates: Tensor) -> Tensor:
@@ -521,7 +550,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         """Scores of candidates ``actions [H, R, A]`` from latents ``z [R, L]``: ``[R]``."""
         return self._add_q_terminal(*self._imagine(z, actions))
 
-    def _add_q_terminal(self, ret: Tensor, z: Tensor) -> Tensor:
+    def _add_q_terminal(self, ret: Tensor, z: Tensor, alive: Tensor | None) -> Tensor:
         if self.terminal != "q":
             return ret
         # Eq. (1): Q(z_H, pi(z_H)) with the prior sampled at every candidate's terminal latent
@@ -529,23 +558,25 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         z = z.reshape(-1, z.shape[-1])  # the chunk-policy protocol takes [rows, D]
         action = self._clamp(self._sample_chunks(self._prior_cond(z), 1)[:, 0, 0])
         q = self.critic.q(z, action).view(ret.shape).float()
-        return ret + self.gamma**self.horizon * q
+        return ret + self.gamma**self.horizon * (q if alive is None else alive * q)
 
-    def _imagine(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
-        """The deterministic part of the scores ``[R]`` (with the V terminal) and ``z_H``."""
-        return self._imagine_with_spread(z, actions)[:2]
+    def _imagine(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """The deterministic part of the scores ``[R]`` (with the V terminal), ``z_H`` and
+        ``[R]`` 1 where no termination was predicted (``None`` without a termination head)."""
+        ret, z, _, alive = self._imagine_with_spread(z, actions)
+        return ret, z, alive
 
     def _imagine_with_spread(
         self, z: Tensor, actions: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """:meth:`_imagine` and ``gamma^H |V1 - V2| / 2`` at ``z_H`` ``[R]`` (``None`` unless
-        ``pessimism`` or ``prior_fallback`` reads both heads)."""
-        rewards, z = self._rollout(z, actions)  # [H, R] float32, z_H
+    ) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """:meth:`_imagine`'s ``ret`` and ``z_H``, ``gamma^H |V1 - V2| / 2`` at ``z_H`` ``[R]``
+        (``None`` unless ``pessimism`` or ``prior_fallback`` reads both heads), and ``alive``."""
+        rewards, z, alive = self._rollout(z, actions)  # [H, R] float32, z_H, [R] or None
         discounts = self.gamma ** torch.arange(len(rewards), device=rewards.device)
         # Eq. (6): sum_k gamma^k R(z_{t+k}, a_{t+k}) + gamma^H V(z_{t+H})
         ret, half_range = (discounts.unsqueeze(1) * rewards).sum(0), None
         if self.terminal == "value":
-            end = self.gamma**self.horizon
+            end = self.gamma**self.horizon if alive is None else self.gamma**self.horizon * alive
             if self._needs_heads:
                 heads = self._heads(z).squeeze(-1).float()  # [2, R]
                 half_range = (heads[0] - heads[1]).abs() / 2
@@ -557,15 +588,20 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             else:
                 value = self._value(z).squeeze(-1).float()
             ret = ret + end * value
-        return ret, z, half_range
+        return ret, z, half_range, alive
 
-    def _protocol_rollout(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
-        """Per-step rewards ``[H, R]`` and the final latent, through the world-model protocol."""
-        rewards = []
+    def _protocol_rollout(self, z: Tensor, actions: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Per-step rewards ``[H, R]``, the final latent and, with a termination head, ``[R]``
+        1 where no termination was predicted (rewards after one are 0), through the protocol."""
+        rewards, alive = [], None if self._terminates is None else z.new_ones(z.shape[0])
         for a in actions:
             z, reward = self._step(z, a)
-            rewards.append(reward.squeeze(-1).float())
-        return torch.stack(rewards), z
+            reward = reward.squeeze(-1).float()
+            if alive is not None:
+                reward = reward * alive
+                alive = alive * ~self._terminates(z)
+            rewards.append(reward)
+        return torch.stack(rewards), z, alive
 
     def _step(self, z: Tensor, a: Tensor) -> tuple[Tensor, Tensor]:
         if self._next_and_reward is not None:

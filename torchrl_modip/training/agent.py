@@ -55,15 +55,17 @@ class MODIPAgent(nn.Module):
         m, p = cfg.model, cfg.policy
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.gamma = cfg.loss.gamma  # the planner discounts as the critic was trained (Eq. (6))
+        info = task_info(cfg.task.name)
         self.world_model = LatentWorldModel(
             obs_dim,
             action_dim,
             latent_dim=m.latent_dim,
             sparse_reward=cfg.task.sparse,
-            reward_max=task_info(cfg.task.name).reward_max,
+            reward_max=info.reward_max,
             enc_dim=m.enc_dim,
             mlp_dim=m.mlp_dim,
             simnorm_dim=m.simnorm_dim,
+            termination=info.fails_by_termination if m.termination is None else m.termination,
         )
         self.critic = Critic(m.latent_dim, action_dim, mlp_dim=m.mlp_dim)
         self.condition = PolicyCondition(p.condition)

@@ -115,6 +115,8 @@ class ModelConfig:
     enc_dim: int = _default(LatentWorldModel, "enc_dim")  # [D]
     mlp_dim: int = _default(LatentWorldModel, "mlp_dim")  # [D] dynamics and reward MLPs
     simnorm_dim: int = _default(LatentWorldModel, "simnorm_dim")  # [D]
+    # [TD-MPC2] a termination head; None: where the task fails by terminating (TaskInfo)
+    termination: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -158,6 +160,7 @@ class PlannerConfig:
     score_norm: bool = _default(DPGuidedMPPIPlanner, "score_norm")  # [ours] scale-free weights
     pessimism: float | None = _default(DPGuidedMPPIPlanner, "pessimism")  # [ours] None: min V
     prior_fallback: float | None = _default(DPGuidedMPPIPlanner, "prior_fallback")  # [ours]
+    termination: bool = _default(DPGuidedMPPIPlanner, "termination")  # [TD-MPC2] read the head
     min_std: float = _default(DPGuidedMPPIPlanner, "min_std")  # [TD-MPC2] std clamp
     max_std: float = _default(DPGuidedMPPIPlanner, "max_std")  # [TD-MPC2]
     terminal: Literal["value", "q", "none"] = _default(DPGuidedMPPIPlanner, "terminal")
@@ -189,6 +192,7 @@ class LossConfig:
     consistency_coef: float = _default(MODIPLoss, "consistency_coef")  # [D]
     reward_coef: float = _default(MODIPLoss, "reward_coef")  # [D]
     value_coef: float = _default(MODIPLoss, "value_coef")  # [D]
+    termination_coef: float = _default(MODIPLoss, "termination_coef")  # [TD-MPC2]
     rho: float = _default(MODIPLoss, "rho")  # [D] "gradient reduction"
     rho_means: Literal["kept", "reduced"] = _default(MODIPLoss, "rho_means")  # [AFU]
     indicator_vs: Literal["target", "q"] = _default(MODIPLoss, "indicator_vs")  # [AFU]
@@ -297,7 +301,11 @@ class EvalConfig:
 
 # Settings added with a new default, and the value a run saved before them had: the DP read the
 # latent alone (its input size depends on it), and trained on the first step of each slice.
-_ADDED_SINCE = {("policy", "condition"): "latent", ("optim", "policy_step"): "first"}
+_ADDED_SINCE = {
+    ("policy", "condition"): "latent",
+    ("optim", "policy_step"): "first",
+    ("model", "termination"): False,
+}
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,7 @@ def make_model_loss(cfg: TrainConfig, agent: MODIPAgent) -> tuple[MODIPLoss, Sof
         consistency_coef=loss.consistency_coef,
         reward_coef=loss.reward_coef,
         value_coef=loss.value_coef,
+        termination_coef=loss.termination_coef,
         rho=loss.rho,
         rho_means=loss.rho_means,
         indicator_vs=loss.indicator_vs,
