@@ -9,7 +9,7 @@ import torch
 
 from torchrl_modip.data import OfflineOnlineBuffer
 from torchrl_modip.modules import Critic, LatentWorldModel, make_diffusion_actor
-from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss
+from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss, TDMPC2PolicyLoss
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 
 DOCUMENTED = [
@@ -18,6 +18,7 @@ DOCUMENTED = [
     make_diffusion_actor,
     MODIPLoss,
     DiffusionBCLoss,
+    TDMPC2PolicyLoss,
     DPGuidedMPPIPlanner,
     OfflineOnlineBuffer,
 ]

@@ -1,4 +1,5 @@
-"""Tests of MODIPLoss and DiffusionBCLoss, in the style of TorchRL's loss tests."""
+"""Tests of MODIPLoss, DiffusionBCLoss and TDMPC2PolicyLoss, in the style of TorchRL's loss
+tests."""
 
 from __future__ import annotations
 
@@ -19,7 +20,13 @@ from torchrl_modip.modules import (
     make_diffusion_actor,
     make_gaussian_actor,
 )
-from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss, value_advantage_loss
+from torchrl_modip.objectives import (
+    DiffusionBCLoss,
+    MODIPLoss,
+    RunningScale,
+    TDMPC2PolicyLoss,
+    value_advantage_loss,
+)
 
 # Losses built without a SoftUpdate warn about their target parameters; that is intended here.
 pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
@@ -684,3 +691,134 @@ def test_missing_keys_name_the_key_and_set_keys():
     td = _slice()
     td["next", "term"] = td["next", "terminated"]
     assert torch.isfinite(MODIPLoss.total(model(td)))
+
+
+# ---------------------------------------------------------------- TD-MPC2's policy objective
+
+
+class _ToyQ(nn.Module):
+    """``Q(z, a) = -sum((a - target)^2) + z . w``: its best action is ``target`` everywhere."""
+
+    def __init__(self, target: float = 0.3):
+        super().__init__()
+        self.target = nn.Parameter(torch.tensor(target))
+        self.w = nn.Parameter(torch.linspace(-1.0, 1.0, LATENT))
+
+    def q(self, z, a):
+        return -((a - self.target) ** 2).sum(-1, keepdim=True) + (z * self.w).sum(-1, keepdim=True)
+
+
+@pytest.mark.parametrize("chunk", [1, 2])
+def test_tdmpc2_policy_gradient_reaches_only_the_actor(chunk):
+    """The objective trains every actor parameter and nothing else: not the critic, not the
+    world model the chunk's later steps are valued along, not the latents."""
+    world_model, critic = _models()
+    actor = make_gaussian_actor(LATENT, ACT, chunk=chunk, mlp_dim=MLP)
+    loss = TDMPC2PolicyLoss(actor, critic, world_model=world_model)
+    assert {id(p) for p in loss.parameters()} == {id(p) for p in actor.parameters()}
+    td = TensorDict(latent=torch.randn(B, T, LATENT, requires_grad=True), batch_size=[B, T])
+    out = loss(td)
+    assert set(out.keys()) == set(loss.out_keys)
+    out["loss_policy"].backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert all(p.grad is None for p in [*critic.parameters(), *world_model.parameters()])
+    assert td["latent"].grad is None
+
+
+def test_tdmpc2_policy_loss_by_hand():
+    """The loss against TD-MPC2's update_pi written out on a [2, 3] batch: the scale updated on
+    the first latents' Q, then -mean_t rho^t mean_B(alpha scaled_entropy + Q / S), with
+    scaled_entropy in TD-MPC2's own form (-log_prob * entropy_scale)."""
+    torch.manual_seed(0)
+    policy = GaussianChunkPolicy(LATENT, ACT, chunk=1, mlp_dim=MLP)
+    critic = _ToyQ()
+    with torch.no_grad():
+        critic.w.mul_(5.0)  # Q spread wider than 1 across the batch: the scale moves
+    alpha, rho, tau = 0.5, 0.5, 0.25
+    loss = TDMPC2PolicyLoss(policy, critic, entropy_coef=alpha, rho=rho, scale_tau=tau)
+    z = torch.randn(2, 3, LATENT)
+    torch.manual_seed(1)
+    out = loss(TensorDict(latent=z, batch_size=[2, 3]))
+
+    torch.manual_seed(1)
+    with torch.no_grad():
+        mean, log_std = policy._mean_log_std(z)
+        eps = torch.randn(mean.shape)
+        u = mean + eps * log_std.exp()
+        a = torch.tanh(u)
+        gauss = (-0.5 * eps**2 - log_std - 0.9189385175704956).sum(-1, keepdim=True)
+        log_prob = gauss - torch.log(torch.relu(1 - a**2) + 1e-6).sum(-1, keepdim=True)
+        scaled_entropy = -log_prob * (gauss * ACT) / (log_prob + 1e-8)  # TD-MPC2's pi()
+        q = critic.q(z, a)  # [2, 3, 1]
+        first = q[:, 0].flatten().sort().values  # two values: P5 and P95 interpolate them
+        spread = (first[0] + 0.95 * (first[1] - first[0])) - (
+            first[0] + 0.05 * (first[1] - first[0])
+        )
+        scale = 1 + tau * (max(spread.item(), 1.0) - 1)
+        per_t = (alpha * scaled_entropy + q / scale).mean((0, 2))
+        expected = -(per_t * torch.tensor([1.0, rho, rho**2])).mean()
+    assert spread > 1
+    torch.testing.assert_close(out["policy_scale"], torch.tensor(scale))
+    torch.testing.assert_close(out["loss_policy"], expected, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out["policy_q"], q.mean())
+    torch.testing.assert_close(out["policy_entropy"], -log_prob.mean(), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(
+        out["policy_scaled_entropy"], scaled_entropy.mean(), rtol=1e-4, atol=1e-4
+    )
+
+
+def test_running_scale_percentile_update_by_hand():
+    """S <- S + tau (max(P95 - P5, 1) - S), percentiles linearly interpolated; a non-finite
+    batch leaves S; the value is a buffer of the state dict."""
+    scale = RunningScale(tau=0.1)
+    assert scale.value.item() == 1.0
+    scale.update(torch.arange(21.0).reshape(21, 1))  # P5 = 1, P95 = 19
+    torch.testing.assert_close(scale.value, torch.tensor([1 + 0.1 * (18 - 1)]))
+    scale.update(torch.tensor([[0.0], [10.0]]))  # P5 = 0.5, P95 = 9.5: range 9
+    expected = 2.7 + 0.1 * (9 - 2.7)
+    torch.testing.assert_close(scale.value, torch.tensor([expected]))
+    scale.update(torch.tensor([[0.0], [0.4]]))  # range below 1: clamped to 1
+    expected = expected + 0.1 * (1 - expected)
+    torch.testing.assert_close(scale.value, torch.tensor([expected]))
+    scale.update(torch.tensor([[0.0], [float("nan")]]))
+    torch.testing.assert_close(scale.value, torch.tensor([expected]))
+    torch.testing.assert_close(scale(torch.tensor([3.0])), torch.tensor([3.0 / expected]))
+    restored = RunningScale()
+    restored.load_state_dict(scale.state_dict())
+    torch.testing.assert_close(restored.value, scale.value)
+
+
+def test_tdmpc2_policy_fit_moves_the_mean_to_the_best_action():
+    """A short fit against Q = -(a - 0.3)^2 brings the Gaussian's tanh(mean) to 0.3."""
+    torch.manual_seed(0)
+    policy = GaussianChunkPolicy(LATENT, 1, chunk=1, mlp_dim=MLP)
+    loss = TDMPC2PolicyLoss(policy, _ToyQ(0.3))
+    z = torch.randn(64, LATENT)
+    td = TensorDict(latent=z, batch_size=[64])
+    before = policy.deterministic_chunks(z)
+    assert (before - 0.3).abs().mean() > 0.2
+    optim = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(300):
+        optim.zero_grad()
+        loss(td)["loss_policy"].backward()
+        optim.step()
+    after = policy.deterministic_chunks(z)
+    assert (after - 0.3).abs().max() < 0.05
+
+
+def test_tdmpc2_policy_needs_a_reparameterised_policy_and_a_model_for_chunks():
+    critic = Critic(LATENT, ACT, mlp_dim=MLP)
+    with pytest.raises(TypeError, match="rsample_chunks"):
+        TDMPC2PolicyLoss(_actor("diffusion"), critic)
+    with pytest.raises(ValueError, match="world_model"):
+        TDMPC2PolicyLoss(make_gaussian_actor(LATENT, ACT, chunk=2, mlp_dim=MLP), critic)
+
+
+def test_tdmpc2_policy_set_keys_and_missing_key():
+    loss = TDMPC2PolicyLoss(make_gaussian_actor(LATENT, ACT, chunk=1, mlp_dim=MLP), _ToyQ())
+    loss.set_keys(latent="z")
+    assert loss.in_keys == ["z"]
+    with pytest.raises(KeyError, match=r"'z'.*set_keys\(latent=<key>\)"):
+        loss(TensorDict(latent=torch.randn(B, LATENT), batch_size=[B]))
+    out = loss(TensorDict(z=torch.randn(B, LATENT), batch_size=[B]))
+    assert torch.isfinite(out["loss_policy"])

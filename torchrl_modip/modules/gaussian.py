@@ -15,6 +15,11 @@ __all__ = ["GaussianChunkPolicy"]
 _HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
 
 
+def _log_det_tanh(u: Tensor) -> Tensor:
+    """``log(1 - tanh(u)²)`` elementwise, stably."""
+    return 2 * (math.log(2) - u - F.softplus(-2 * u))
+
+
 class GaussianChunkPolicy(nn.Module):
     """``π(chunk | cond) = tanh(N(μ(cond), σ(cond)²))`` over the flattened chunk.
 
@@ -23,7 +28,8 @@ class GaussianChunkPolicy(nn.Module):
     policy class. The MLP is TD-MPC2's policy network (cond → 512 → 512 → 2·H_π·A, LayerNorm +
     Mish); ``log σ`` is squashed into ``[log_std_min, log_std_max]`` as in TD-MPC2, with a
     minimum of -5 (rather than -10) so the distillation NLL stays well conditioned.
-    ``deterministic_chunks`` is ``tanh(μ)``.
+    ``deterministic_chunks`` is ``tanh(μ)``; ``rsample_chunks`` draws with gradient (the
+    reparameterisation TD-MPC2's policy objective differentiates).
 
     ``bc_loss`` is the β-NLL of Seitzer et al. (2022), each dimension's Gaussian term weighted
     by ``stop_grad(σ^{2β})``. With β = 0 (the plain NLL) a target that the mean misses is
@@ -67,9 +73,22 @@ class GaussianChunkPolicy(nn.Module):
         gauss = -0.5 * ((u - mean) * torch.exp(-log_std)).pow(2) - log_std - _HALF_LOG_2PI
         if self.nll_beta:
             gauss = gauss * torch.exp(2 * self.nll_beta * log_std.detach())
-        log_det = 2 * (math.log(2) - u - F.softplus(-2 * u))  # log(1 - tanh(u)²), stably
-        nll = -(gauss - log_det).sum(-1)
+        nll = -(gauss - _log_det_tanh(u)).sum(-1)
         return nll if reduction == "none" else nll.mean()
+
+    def rsample_chunks(
+        self, cond: Tensor, *, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """One reparameterised chunk per condition, differentiable in the parameters:
+        ``(chunk [..., H_π, A], log π(chunk) [..., 1], log N(u; μ, σ) [..., 1])``, the
+        second with the tanh Jacobian, the third of the pre-tanh sample ``u`` alone."""
+        mean, log_std = self._mean_log_std(cond)
+        noise = torch.randn(mean.shape, generator=generator, device=cond.device, dtype=mean.dtype)
+        u = mean + log_std.exp() * noise
+        gauss_log_prob = (-0.5 * noise.pow(2) - log_std - _HALF_LOG_2PI).sum(-1, keepdim=True)
+        log_prob = gauss_log_prob - _log_det_tanh(u).sum(-1, keepdim=True)
+        chunk = torch.tanh(u).view(*cond.shape[:-1], self.chunk, self.action_dim)
+        return chunk, log_prob, gauss_log_prob
 
     @torch.no_grad()
     def sample_chunks(
