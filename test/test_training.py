@@ -113,6 +113,11 @@ def test_config_defaults_are_appendix_d():
         (_OBS_COND | {"planner": {"terminal": "q"}}, "policy.condition"),
         (_OBS_COND | {"planner": {"horizon": 8}}, "policy.condition"),
         (_OBS_COND | {"loss": {"policy_coupled_targets": True}}, "policy.condition"),
+        (_OBS_COND | {"online": {"policy_target": "tdmpc2"}}, "policy.condition"),
+        (
+            {"policy": {"condition": "latent"}, "online": {"policy_target": "tdmpc2"}},
+            "online.policy_target",
+        ),
     ],
 )
 def test_config_errors_are_one_line_naming_the_key(data, key):
@@ -138,6 +143,15 @@ def test_config_replace():
         ("no_offline_pretrain", lambda c: not c.offline.pretrain),
         ("policy_coupled_targets", lambda c: c.loss.policy_coupled_targets),
         ("bc_continued", lambda c: c.online.policy_target == "offline"),
+        (
+            "tdmpc2",
+            lambda c: (
+                (c.policy.kind, c.policy.condition, c.policy.chunk) == ("gaussian", "latent", 1)
+                and c.planner.terminal == "q"
+                and c.loss.policy_coupled_targets
+                and c.online.policy_target == "tdmpc2"
+            ),
+        ),
     ],
 )
 def test_ablation_groups(ablation, check):
@@ -517,6 +531,7 @@ def test_compiled_bfloat16_planner_follows_training(minari_root, tmp_path):
         "no_offline_pretrain",
         "policy_coupled_targets",
         "bc_continued",
+        "tdmpc2",
     ],
 )
 def test_every_ablation_runs(minari_root, tmp_path, ablation):
@@ -560,6 +575,35 @@ def test_bc_continued_clones_offline_data_only(minari_root, tmp_path):
     assert "loss_diffusion_reg" not in metrics and "lambda" not in metrics
     after = list(trainer.agent.actor.parameters())
     assert any(not torch.equal(b, a) for b, a in zip(before, after))  # the DP still trains
+
+
+def test_tdmpc2_trains_its_prior_on_its_objective_and_resumes_its_scale(minari_root, tmp_path):
+    """``ablation=tdmpc2``: online, the Gaussian prior's step is TD-MPC2's objective (logged as
+    ``loss_policy``; no distillation, no regulariser) at the latents of all H + 1 states of each
+    slice; the Q scale is saved with the checkpoint and restored on resume."""
+    cfg = hopper_cfg(minari_root, tmp_path, "ablation=tdmpc2", f"run_dir={tmp_path / 'run'}")
+    trainer = MODIPTrainer(cfg)
+    trainer.train()
+    scalars = next((tmp_path / "run" / "logs").glob("*/scalars"))
+    logged = [float(line.split(",")[1]) for line in (scalars / "train/loss_policy.csv").open()]
+    assert logged and torch.isfinite(torch.tensor(logged)).all()
+    assert not (scalars / "train/loss_diffusion.csv").exists()
+    updater = trainer.agent.updater
+    seen, encode = [], trainer.agent.world_model.encode
+    trainer.agent.world_model.encode = lambda obs: seen.append(obs.shape) or encode(obs)
+    before = [p.detach().clone() for p in trainer.agent.actor.parameters()]
+    metrics = trainer._online_update()
+    assert "loss_policy" in metrics and "loss_diffusion" not in metrics and "lambda" not in metrics
+    horizon = cfg.planner.horizon
+    assert seen[-1] == (cfg.optim.batch_size, horizon + 1, trainer.agent.obs_dim)
+    after = list(trainer.agent.actor.parameters())
+    assert any(not torch.equal(b, a) for b, a in zip(before, after))
+    assert "bc_action_chunk" not in trainer.buffer.step_keys  # no Eq. (5) targets
+    updater.tdmpc2_loss.scale.value.fill_(3.0)
+    trainer.save()
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")["policy_scale"]
+    resumed = MODIPTrainer(cfg.replace(resume=True))
+    assert resumed.agent.updater.tdmpc2_loss.scale.value.item() == 3.0
 
 
 @pytest.mark.parametrize("policy_step", ["first", "any"])

@@ -32,7 +32,7 @@ from omegaconf import OmegaConf
 
 from torchrl_modip.envs import TASKS, DatasetKind, TaskInfo
 from torchrl_modip.modules import DiffusionChunkPolicy, GaussianChunkPolicy, LatentWorldModel
-from torchrl_modip.objectives import MODIPLoss
+from torchrl_modip.objectives import MODIPLoss, TDMPC2PolicyLoss
 from torchrl_modip.planners import DPGuidedMPPIPlanner
 
 
@@ -271,7 +271,9 @@ class OnlineConfig:
     method): Eq. (5), the planner's chunks on ``beta(t)``-mixed batches with the frozen-BC
     regulariser. ``offline``: Eq. (4) on offline-only batches, as in the BC stage, while the
     world model, critic and planner train and collect as usual (the ``bc_continued`` ablation:
-    BC trained as long, in the same pipeline, is the control MODIP's DP must beat).
+    BC trained as long, in the same pipeline, is the control MODIP's DP must beat). ``tdmpc2``:
+    TD-MPC2's policy objective (max Q with its entropy bonus and Q scale) on the same batches,
+    for a Gaussian prior on the latent (the ``tdmpc2`` ablation: TD-MPC2 from MODIP's pretraining).
     """
 
     total_steps: int = 1_000_000  # [C] env steps of online fine-tuning (Table 1: 10^6)
@@ -281,7 +283,9 @@ class OnlineConfig:
     ray_address: str | None = None
     updates_per_step: float = 1.0  # [TD-MPC2] gradient updates per env step
     reg_targets: Literal["fresh", "stored"] = "fresh"  # [ours]
-    policy_target: Literal["planner", "offline"] = "planner"  # [ours]
+    policy_target: Literal["planner", "offline", "tdmpc2"] = "planner"  # [ours]
+    # policy_target=tdmpc2's entropy bonus (its rho and Q-scale rate: loss.rollout_coef, tau)
+    entropy_coef: float = _default(TDMPC2PolicyLoss, "entropy_coef")  # [TD-MPC2]
     online_capacity: int = 1_000_000  # [TD-MPC2] online buffer size
     log_every: int = 1000  # [ours] env steps between training-metric log lines
     checkpoint_every: int = 50_000  # [ours] env steps between checkpoints
@@ -575,6 +579,7 @@ def _check_ranges(cfg: TrainConfig) -> None:
             ),
             "planner.terminal=q": p.terminal == "q",
             "loss.policy_coupled_targets=true": cfg.loss.policy_coupled_targets,
+            "online.policy_target=tdmpc2": cfg.online.policy_target == "tdmpc2",
         }
         imagined = [name for name, on in samples_imagined.items() if on]
         if imagined:
@@ -582,6 +587,11 @@ def _check_ranges(cfg: TrainConfig) -> None:
                 f"policy.condition={cfg.policy.condition}: {imagined[0]} samples the policy at "
                 "imagined latents, where there is no observation; use policy.condition=latent"
             )
+    if cfg.online.policy_target == "tdmpc2" and cfg.policy.kind != "gaussian":
+        raise ConfigError(
+            "online.policy_target: tdmpc2 differentiates reparameterised draws of the Gaussian "
+            f"prior; use policy.kind=gaussian, got policy.kind={cfg.policy.kind}"
+        )
     if cfg.online.total_steps % cfg.online.frames_per_batch:
         raise ConfigError(
             f"online.total_steps: must be a multiple of online.frames_per_batch "

@@ -1,8 +1,9 @@
 """The update maths of one MODIP agent (TD-MPC2's ``tdmpc2.py`` to the trainer's loop): the
 world-model + critic step (Eq. (3), EMA targets), the chunk policy's steps (Eq. (4) offline,
-Eq. (5) online with the frozen-BC regulariser weighted by ``lambda(t)``), gradient clipping,
-bfloat16 autocast and the non-finite guard. :class:`MODIPAgent` holds one and exposes it as
-``update`` / ``update_model`` / ``update_bc``; the trainer only samples, counts and logs.
+Eq. (5) online with the frozen-BC regulariser weighted by ``lambda(t)``, or the ``tdmpc2``
+ablation's TD-MPC2 objective), gradient clipping, bfloat16 autocast and the non-finite guard.
+:class:`MODIPAgent` holds one and exposes it as ``update`` / ``update_model`` / ``update_bc``;
+the trainer only samples, counts and logs.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from torch.nn.utils import clip_grad_norm_
 from torchrl.objectives import SoftUpdate
 
 from torchrl_modip.modules import POLICY_COND_KEY
-from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss
+from torchrl_modip.objectives import DiffusionBCLoss, MODIPLoss, TDMPC2PolicyLoss
 from torchrl_modip.training.config import ConfigError, TrainConfig
 from torchrl_modip.training.schedules import LinearSchedule
 
@@ -42,6 +43,10 @@ class MODIPUpdate:
         amp_dtype: the autocast dtype of the forwards (``None``: float32).
         sample_offline: offline-only batches on the update's device, for the ``bc_continued``
             control (``online.policy_target=offline``), whose online DP step is Eq. (4).
+
+    With ``online.policy_target=tdmpc2`` (the ``tdmpc2`` ablation) the online policy step is
+    TD-MPC2's objective (:class:`~torchrl_modip.objectives.TDMPC2PolicyLoss`) in place of Eq. (5):
+    the Gaussian prior, conditioned on the latent alone, maximises Q at the latents of the batch.
     """
 
     def __init__(
@@ -66,6 +71,7 @@ class MODIPUpdate:
         self.grad_clip = cfg.optim.grad_clip
         self.policy_step = cfg.optim.policy_step
         self.bc_continued = cfg.online.policy_target == "offline"
+        self.tdmpc2_loss = self._tdmpc2_loss(cfg) if cfg.online.policy_target == "tdmpc2" else None
         if self.bc_continued and sample_offline is None:
             raise ValueError("online.policy_target=offline needs sample_offline")
         self.sample_offline = sample_offline
@@ -78,11 +84,14 @@ class MODIPUpdate:
     # ------------------------------------------------------------------ public
     def update(self, batch: TensorDictBase, step: int) -> dict:
         """One online update at online update ``step`` (``t`` of ``lambda(t)``): the model
-        step on ``batch``, then the DP's step (Eq. (5) on the same batch, or the
-        ``bc_continued`` control's Eq. (4) on an offline batch), then the DP's EMA."""
+        step on ``batch``, then the DP's step (Eq. (5) on the same batch, the ``bc_continued``
+        control's Eq. (4) on an offline batch, or the ``tdmpc2`` ablation's objective on the same
+        batch), then the DP's EMA."""
         metrics = self.update_model(batch)
         if self.bc_continued:
             metrics.update(self.update_bc(self.sample_offline()))
+        elif self.tdmpc2_loss is not None:
+            metrics.update(self.update_tdmpc2(batch))
         else:
             distill = self.build_distill_loss(step)
             distill.reg_coef = self.reg_schedule(step)
@@ -130,14 +139,17 @@ class MODIPUpdate:
                 td.set(REG_TARGET_KEY, steps.get(REG_TARGET_KEY))
             elif loss_module.reg_policy is not None:
                 td.set(_BC_COND_KEY, self.agent.bc_condition(obs))
-        with self.autocast():
-            out = loss_module(td)
-            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
-        grad_norm, finite = self._step(loss, self.policy_params, self.policy_optim)
-        metrics = {key: value.detach() for key, value in out.items()}
-        metrics["grad_norm_policy"] = grad_norm
-        metrics["skipped_policy"] = float(not finite)
-        return metrics
+        return self._policy_step(loss_module, td)
+
+    def update_tdmpc2(self, batch: TensorDictBase) -> dict:
+        """One step of TD-MPC2's policy objective at the online encoder's latents of every
+        state of each slice, ``h(s_0)..h(s_H)`` (TD-MPC2 trains its policy on ``H + 1`` latents
+        of each slice too)."""
+        obs = torch.cat([batch.get("observation"), batch.get(("next", "observation"))[:, -1:]], 1)
+        with torch.no_grad(), self.autocast():
+            latent = self.agent.world_model.encode(obs)
+        td = TensorDict({"latent": latent}, batch_size=latent.shape[:2])
+        return self._policy_step(self.tdmpc2_loss, td)
 
     def build_distill_loss(self, step: int) -> DiffusionBCLoss:
         """Eq. (5)'s loss over the frozen BC policy, built at the first online update (or
@@ -150,9 +162,9 @@ class MODIPUpdate:
 
     def needs_offline_reg_targets(self, buffer) -> bool:
         """Whether Eq. (5)'s ``a_reg`` is still to be drawn for ``buffer``'s offline steps
-        (``online.reg_targets=stored``; none for ``bc_continued``, whose Eq. (4) has no
-        regulariser). A ``fresh`` resume of a run that stored them is refused."""
-        if self.bc_continued:
+        (``online.reg_targets=stored``; none for ``bc_continued`` and ``tdmpc2``, whose policy
+        steps have no regulariser). A ``fresh`` resume of a run that stored them is refused."""
+        if self.bc_continued or self.tdmpc2_loss is not None:
             return False
         if not self.store_reg_targets:
             if buffer.online_holds(REG_TARGET_KEY):
@@ -176,20 +188,28 @@ class MODIPUpdate:
         )
 
     def state_dict(self) -> dict:
-        """The checkpoint's ``model_loss`` (online + EMA target networks) and optimizer entries."""
-        return {
+        """The checkpoint's ``model_loss`` (online + EMA target networks) and optimizer entries,
+        and with ``online.policy_target=tdmpc2`` its Q scale ``policy_scale``."""
+        state = {
             "model_loss": self.model_loss.state_dict(),
             "model_optim": self.model_optim.state_dict(),
             "policy_optim": self.policy_optim.state_dict(),
         }
+        if self.tdmpc2_loss is not None:
+            state["policy_scale"] = self.tdmpc2_loss.scale.state_dict()
+        return state
 
     def load_state_dict(self, state: dict, *, policy: bool = True) -> None:
         """Load :meth:`state_dict`'s entries; ``policy=False`` keeps the actor's optimizer
-        fresh (a model stage of another prior, whose actor is not this one)."""
+        fresh (a model stage of another prior, whose actor is not this one), and so does a
+        checkpoint without ``policy_scale`` its Q scale (a run whose policy step was not
+        TD-MPC2's)."""
         self.model_loss.load_state_dict(state["model_loss"])
         self.model_optim.load_state_dict(state["model_optim"])
         if policy:
             self.policy_optim.load_state_dict(state["policy_optim"])
+            if self.tdmpc2_loss is not None and "policy_scale" in state:
+                self.tdmpc2_loss.scale.load_state_dict(state["policy_scale"])
 
     # ------------------------------------------------------------------ internals
     def _step(self, loss: torch.Tensor, params: list, optim: torch.optim.Optimizer):
@@ -203,6 +223,29 @@ class MODIPUpdate:
         if finite:
             optim.step()
         return grad_norm, finite
+
+    def _policy_step(self, loss_module, td: TensorDictBase) -> dict:
+        """One actor step on the sum of ``loss_module(td)``'s ``loss_*`` entries."""
+        with self.autocast():
+            out = loss_module(td)
+            loss = sum(value for key, value in out.items() if key.startswith("loss_"))
+        grad_norm, finite = self._step(loss, self.policy_params, self.policy_optim)
+        metrics = {key: value.detach() for key, value in out.items()}
+        metrics["grad_norm_policy"] = grad_norm
+        metrics["skipped_policy"] = float(not finite)
+        return metrics
+
+    def _tdmpc2_loss(self, cfg: TrainConfig) -> TDMPC2PolicyLoss:
+        """TD-MPC2's policy objective over the agent's networks, with TD-MPC2's ties: its
+        ``rho`` is the world model's rollout weight, its scale's rate the targets' ``tau``."""
+        return TDMPC2PolicyLoss(
+            self.agent.actor,
+            self.agent.critic,
+            world_model=self.agent.world_model,
+            entropy_coef=cfg.online.entropy_coef,
+            rho=cfg.loss.rollout_coef,
+            scale_tau=cfg.loss.tau,
+        )
 
     def _policy_loss(self, **kwargs) -> DiffusionBCLoss:
         """Eq. (4) (Eq. (5) with ``reg_actor``) on the conditions :meth:`policy_update` sets."""
