@@ -10,7 +10,8 @@ DSRL and PA-RL x seeds, one task.
 Keys (``GridConfig``; a ``grid=`` YAML file gives them as a mapping, ``key=value`` arguments
 override it; values are read as YAML, so ``seeds=[0,1,2]``): ``task``, ``dataset``,
 ``dataset_kind``, ``dataset_root`` (default: the task's own data and loader), ``seeds``,
-``methods`` (any of ``modip``, ``bc_continued``, ``prior_mlp``, ``rlpd``, ``dsrl``, ``parl``),
+``methods`` (any of ``modip``, ``bc_continued``, ``prior_mlp``, ``rlpd``, ``dsrl``, ``parl``,
+and ``tdmpc2``, which runs only where ``methods`` names it),
 ``total_steps`` (the online env-step budget of every method: MODIP's ``online.total_steps``,
 the baselines' ``total_steps``), ``eval_every``, ``eval_episodes``, ``last_evals`` (the
 table's second read-out: each seed's mean over its last ``last_evals`` evaluations),
@@ -44,6 +45,11 @@ What it does: each (method, seed) is one subprocess with its own run directory
 - ``prior_mlp`` is the same with ``ablation=prior_mlp`` (the Gaussian MLP prior, paper
   Table 2), reported by its planner; it starts from the ``modip`` run's model stage too (the
   model stage never calls the actor), so only the prior differs;
+- ``tdmpc2`` is the same with ``ablation=tdmpc2`` (TD-MPC2 from the same pretraining, Table 1:
+  a Gaussian prior of single actions trained by TD-MPC2's objective, the Q terminal and
+  policy-coupled targets), reported by its planner; its model stage trains on policy-coupled
+  targets, so it pretrains on its own with the grid's ``modip`` settings (a run started from
+  another model stage must share its loss settings);
 - ``rlpd`` is ``python -m torchrl_modip.baselines.rlpd`` (random networks, the offline data in
   its replay);
 - ``dsrl`` and ``parl`` are ``python -m torchrl_modip.baselines.dsrl`` / ``.parl`` started from
@@ -153,6 +159,13 @@ METHODS = {
         pretrained_by="modip",
         reread_also=(("MLP prior: its Gaussian BC", "bc"), ("MLP prior: actor alone", "policy")),
     ),
+    # Table 1's TD-MPC2: MODIP's pipeline and sizes, TD-MPC2's prior, objective, terminal, targets.
+    "tdmpc2": Method(
+        "modip",
+        "tdmpc2",
+        (("TD-MPC2 (planner)", "planner"),),
+        reread_also=(("TD-MPC2: its Gaussian BC", "bc"), ("TD-MPC2: prior alone", "policy")),
+    ),
     "rlpd": Method("rlpd", None, (("RLPD", "policy"),)),
     # The diffusion-policy peers, from the same BC as MODIP's run (its frozen BC actor).
     "dsrl": Method("dsrl", None, (("DSRL", "policy"),), pretrained_by="modip"),
@@ -170,7 +183,8 @@ class GridConfig:
     dataset_kind: str | None = None
     dataset_root: str | None = None
     seeds: tuple[int, ...] = (0, 1, 2)
-    methods: tuple[str, ...] = tuple(METHODS)
+    # tdmpc2 only where named: the grids whose results are kept ran without it
+    methods: tuple[str, ...] = tuple(m for m in METHODS if m != "tdmpc2")
     total_steps: int = 20_000
     eval_every: int = 5_000
     eval_episodes: int = 10

@@ -467,3 +467,14 @@ def test_shipped_grids_compose(path, tmp_path):
     differ = {k for k, v in control.to_dict().items() if modip.to_dict()[k] != v}
     assert differ == {"ablation", "online", "run_dir", "init_from"}  # from MODIP's model stage
     assert control.replace(**{"online.policy_target": "planner"}).online == modip.online
+    # TD-MPC2 pretrains on its own: its model stage trains on policy-coupled targets.
+    argv = compare.command(grid, "tdmpc2", 1)[2:]
+    tdmpc2 = TrainConfig.from_dict(compose([a for a in argv if not a.startswith("resume=")]))
+    assert tdmpc2.online.policy_target == "tdmpc2" and tdmpc2.init_from is None
+    assert tdmpc2.offline == modip.offline and tdmpc2.model == modip.model
+
+
+def test_tdmpc2_runs_only_where_named():
+    """The grids whose results are kept ran without TD-MPC2: it is not a default method."""
+    assert "tdmpc2" not in compare.GridConfig().methods
+    assert compare.parse_grid(["methods=[modip,tdmpc2]"]).methods == ("modip", "tdmpc2")
