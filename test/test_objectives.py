@@ -426,6 +426,21 @@ def test_coupled_target_uses_first_action_from_actor():
     assert set(out.keys()) == set(MODIPLoss(world_model, critic)(td).keys())
 
 
+def test_independent_targets_leave_a_coupled_loss_policy_free_within_the_block():
+    """Pretraining with ``policy_coupled``: Eq. (9)'s target, no draw from the (uncloned)
+    policy; after the block the coupled target again."""
+    world_model, critic = _models()
+    sampler = _CountingSampler(action=0.3)
+    loss = MODIPLoss(world_model, critic, policy_coupled=True, actor=sampler)
+    td = _slice()
+    with loss.independent_targets():
+        independent = loss(td)["td_target"]
+    assert sampler.calls == 0 and loss.policy_coupled
+    torch.testing.assert_close(independent, MODIPLoss(world_model, critic)(td)["td_target"])
+    loss(td)
+    assert sampler.calls == 1
+
+
 def test_coupled_loss_with_diffusion_actor():
     actor = make_diffusion_actor(LATENT, ACT, chunk=2, denoising_steps=3, hidden=MLP, emb_dim=8)
     loss = MODIPLoss(*_models(), policy_coupled=True, actor=actor)

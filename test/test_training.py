@@ -483,6 +483,24 @@ def test_agent_update_owns_the_online_update(minari_root, tmp_path):
         acting.update(trainer.buffer.sample(0), 0)
 
 
+def test_coupled_targets_read_the_policy_online_only(minari_root, tmp_path, monkeypatch):
+    """``loss.policy_coupled_targets``: the model stage, which runs before BC, trains on
+    Eq. (9)'s targets; online updates bootstrap through the policy."""
+    trainer = MODIPTrainer(hopper_cfg(minari_root, tmp_path, "ablation=policy_coupled_targets"))
+    chunk_policy = get_chunk_policy(trainer.agent.actor)
+    calls = []
+    sample = chunk_policy.sample_chunks
+    monkeypatch.setattr(
+        chunk_policy, "sample_chunks", lambda *a, **k: calls.append(1) or sample(*a, **k)
+    )
+    batch = trainer.buffer.sample(0)
+    trainer.agent.update_model(batch)
+    assert calls == []
+    trainer.agent.freeze_bc()
+    trainer.agent.update(batch, 0)
+    assert len(calls) >= 1
+
+
 def test_fused_planner_sees_every_optimizer_step(minari_root, tmp_path):
     """After online updates the planner's fused evaluator scores with the updated weights (the
     optimizer must bump the parameters' version counters; fused Adam does not)."""

@@ -11,6 +11,7 @@ training-cost ablation (Table 4).
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -290,6 +291,16 @@ class MODIPLoss(LossModule):
     @in_keys.setter
     def in_keys(self, values) -> None:
         self._in_keys = values
+
+    @contextlib.contextmanager
+    def independent_targets(self):
+        """Eq. (9)'s targets within the block even when ``policy_coupled``: offline pretraining
+        runs before the policy is cloned, whose draws would make the coupled target noise."""
+        coupled, self.policy_coupled = self.policy_coupled, False
+        try:
+            yield self
+        finally:
+            self.policy_coupled = coupled
 
     @staticmethod
     def total(loss_td: TensorDictBase) -> Tensor:

@@ -107,8 +107,9 @@ class MODIPAgent(nn.Module):
         return self._updater().update(batch, step)
 
     def update_model(self, batch) -> dict:
-        """One offline world-model + critic step (Eq. (3)) with the EMA target update."""
-        return self._updater().update_model(batch)
+        """One offline world-model + critic step (Eq. (3)) with the EMA target update, on
+        Eq. (9)'s targets (a coupled target's policy is not cloned yet)."""
+        return self._updater().update_model(batch, pretraining=True)
 
     def update_bc(self, batch) -> dict:
         """One offline behaviour-cloning step of the chunk policy (Eq. (4))."""

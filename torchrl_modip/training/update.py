@@ -9,6 +9,7 @@ the trainer only samples, counts and logs.
 from __future__ import annotations
 
 from collections.abc import Callable
+from contextlib import nullcontext
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -101,12 +102,15 @@ class MODIPUpdate:
         metrics["online_fraction"] = batch.get("is_online")[:, 0].float().mean()
         return metrics
 
-    def update_model(self, batch: TensorDictBase) -> dict:
-        """One Eq. (3) step on ``[B, H]`` slices, gradient clipping, EMA target update.
+    def update_model(self, batch: TensorDictBase, *, pretraining: bool = False) -> dict:
+        """One Eq. (3) step on ``[B, H]`` slices, gradient clipping, EMA target update;
+        ``pretraining``: with Eq. (9)'s targets whatever ``loss.policy_coupled_targets`` says
+        (the model stage comes before the policy's BC).
 
         Metrics stay tensors (no host synchronisation per update); they are read once per log
         line."""
-        with self.autocast():
+        independent = self.model_loss.independent_targets() if pretraining else nullcontext()
+        with self.autocast(), independent:
             out = self.model_loss(batch)
             loss = self.model_loss.total(out)
         grad_norm, finite = self._step(loss, self.model_params, self.model_optim)
