@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchrl_modip.collect import collect
+from torchrl_modip.training.recording import collect
 
 HOPPER_DATASET = "test/hopper/random-v0"
 WALKER_DATASET = "test/walker2d/random-v0"

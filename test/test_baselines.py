@@ -15,12 +15,17 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_modip import behaviour
 from torchrl_modip.baselines import SACAgent, SACConfig
-from torchrl_modip.collect import collect, collect_replay
 from torchrl_modip.collect import main as collect_main
 from torchrl_modip.data.loaders import check_dataset_matches_env, load_minari
 from torchrl_modip.envs import make_env
 from torchrl_modip.runtime import RunStopped
 from torchrl_modip.training.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_modip.training.recording import (
+    collect,
+    collect_replay,
+    load_sac_policy,
+    replay_transitions,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -119,9 +124,7 @@ def test_behaviour_writes_log_last_and_first_crossing_snapshot(run_dir):
     assert not behaviour.threshold_path(run_dir, 1e9).exists()
     last = load_checkpoint(run_dir / "last.pt")
     assert last["counters"]["crossed"] == [-1e9] and len(last["replay"]) == 200
-    medium_replay = behaviour.replay_transitions(
-        run_dir / "last.pt", behaviour.threshold_path(run_dir, -1e9)
-    )
+    medium_replay = replay_transitions(run_dir / "last.pt", behaviour.threshold_path(run_dir, -1e9))
     assert torch.equal(medium_replay["observation"], last["replay"]["observation"][:100])
 
 
@@ -182,7 +185,7 @@ def test_collect_records_the_sac_policy(run_dir, tmp_path):
         root=tmp_path,
     )  # fmt: skip
     env = make_env("hopper")
-    actor = behaviour.load_sac_policy(snapshot)
+    actor = load_sac_policy(snapshot)
     for dataset_id in ("test/hopper/sac-v0", "test/hopper/noisy-v0"):
         td = load_minari(dataset_id, root=tmp_path)
         check_dataset_matches_env(td, env)  # 11-dim observations, 3-dim actions

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import types
 
 import minari
 import numpy as np
@@ -21,7 +20,7 @@ from torchrl_modip.data.loaders import (
     minari_root,
 )
 from torchrl_modip.envs import make_env
-from torchrl_modip.training import TrainConfig, save_checkpoint
+from torchrl_modip.training import TrainConfig, recording, save_checkpoint
 
 
 def test_collect_command_end_to_end(tmp_path):
@@ -101,17 +100,15 @@ def test_checkpoint_policy_carries_state_within_episodes(tmp_path, monkeypatch):
         count = torch.zeros(1) if count is None else count + 1
         return td.update({"action": (0.05 * count).clamp(max=1.0).expand(3), "count": count})
 
-    loaded = []
+    loaded, hopper_checkpoint = [], {"config": {"task": {"name": "hopper"}}}
 
     def load_policy(path, device):
         loaded.append((path, device))
         return actor
 
-    # A stand-in training package: this tests collect's side of load_policy's contract.
-    training = types.ModuleType("torchrl_modip.training")
-    training.load_policy = load_policy
-    training.load_checkpoint = lambda path: {"config": {"task": {"name": "hopper"}}}
-    monkeypatch.setitem(sys.modules, "torchrl_modip.training", training)
+    # Stand-ins for the training layer's loaders: this tests collect's side of their contract.
+    monkeypatch.setattr(recording, "load_policy", load_policy)
+    monkeypatch.setattr(recording, "load_checkpoint", lambda path: hopper_checkpoint)
     checkpoint = tmp_path / "agent.pt"
     checkpoint.write_bytes(b"")
     collect("hopper", "test/hopper/agent-v0", 2, policy=str(checkpoint), root=tmp_path)

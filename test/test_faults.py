@@ -27,7 +27,6 @@ from torch import nn
 from torchrl.envs import Transform
 
 from torchrl_modip import evaluate as evaluate_cli
-from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError, dataset_fingerprint, load_d4rl_hdf5, load_minari
 from torchrl_modip.envs import make_env
 from torchrl_modip.training import ConfigError, MODIPTrainer, load_checkpoint
@@ -35,6 +34,7 @@ from torchrl_modip.training import checkpoint as checkpoint_mod
 from torchrl_modip.training import setup as setup_mod
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.outputs import lock_run_dir
+from torchrl_modip.training.recording import collect
 from torchrl_modip.training.trainer import RunStopped
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -19,7 +19,6 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError, OfflineOnlineBuffer
 from torchrl_modip.envs import TASKS, task_info
 from torchrl_modip.evaluate import parse_args as evaluate_args
@@ -47,6 +46,7 @@ from torchrl_modip.training import config as config_mod
 from torchrl_modip.training.agent import MODIPAgent, load_agent
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import PlannerConfig, TaskConfig
+from torchrl_modip.training.recording import collect
 from torchrl_modip.training.setup import make_collect_env
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

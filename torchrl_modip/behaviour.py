@@ -25,8 +25,8 @@ plays ``eval_episodes`` episodes with reset seeds ``seed + 10000 + i``, always t
   least ``t``: the agent (no optimizers, no buffer), the evaluation, and ``replay_count``, the
   number of transitions collected until then. The buffer holds every step in order (its
   capacity is ``total_steps``), so that agent's replay buffer up to this snapshot, D4RL's
-  medium-replay, is ``replay[:replay_count]`` of any later ``last.pt`` (``replay_transitions``):
-  the buffer is stored once, not per threshold.
+  medium-replay, is ``replay[:replay_count]`` of any later ``last.pt``
+  (``training.recording.replay_transitions``): the buffer is stored once, not per threshold.
 - ``last.pt``, written after the threshold files: the agent with its optimizers, the replay
   buffer (``"replay"``, in write order), counters, the thresholds crossed and the RNG states.
 
@@ -48,9 +48,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from tensordict import TensorDictBase
 from torchrl.collectors import Collector
-from torchrl.modules import ProbabilisticActor
 from tqdm import tqdm
 
 from torchrl_modip.baselines import TRANSITION_KEYS, SACAgent, SACConfig, make_replay_buffer
@@ -112,32 +110,6 @@ class Counters:
 def threshold_path(run_dir: str | Path, threshold: float) -> Path:
     """Where the snapshot for ``threshold`` goes: ``return_1500.pt``, ``return_-1e+09.pt``."""
     return Path(run_dir) / f"return_{threshold:g}.pt"
-
-
-def load_sac_policy(path: str | Path, obs_dim: int | None = None) -> ProbabilisticActor:
-    """The acting SAC actor of a ``last.pt`` or ``return_<t>.pt`` (eval mode, CPU); ValueError
-    when the file is not one, or its policy does not take ``obs_dim``-dim observations."""
-    state = load_checkpoint(path)
-    if "agent" not in state or "loss" not in state["agent"]:
-        raise ValueError(f"{path} is not a checkpoint of python -m torchrl_modip.behaviour")
-    if obs_dim is not None and state["agent"]["obs_dim"] != obs_dim:
-        raise ValueError(
-            f"{path} is a {state['task']} policy on {state['agent']['obs_dim']}-dim "
-            f"observations, not {obs_dim}-dim ones"
-        )
-    return SACAgent.from_state_dict(state["agent"]).actor.eval()
-
-
-def replay_transitions(last: str | Path, snapshot: str | Path | None = None) -> TensorDictBase:
-    """The replay buffer of ``last`` (a ``last.pt``), in collection order, cut to the transitions
-    collected until ``snapshot`` (a ``return_<t>.pt`` of the same run) when given."""
-    replay = load_checkpoint(last)["replay"]
-    if snapshot is None:
-        return replay
-    count = load_checkpoint(snapshot)["replay_count"]
-    if count > len(replay):
-        raise ValueError(f"{snapshot} saw {count} transitions, {last} holds only {len(replay)}")
-    return replay[:count]
 
 
 def train_behaviour(

@@ -2,10 +2,10 @@
 
 No network, no data: :func:`ensure_task_dataset` implements ``TaskConfig``'s fallback. When the
 task's *default* dataset is absent and cannot be downloaded, it says so in one line and records
-a local Minari dataset with :func:`torchrl_modip.collect.collect` (``task.collect_policy`` -
-``random`` by default, or a checkpoint of a trained agent - for ``task.collect_episodes``
-episodes) as :func:`local_dataset_id`, reused by later runs. A dataset the user named is never
-replaced: if it is missing, that is the error.
+a local Minari dataset with :func:`~torchrl_modip.training.recording.collect`
+(``task.collect_policy`` - ``random`` by default, or a checkpoint of a trained agent - for
+``task.collect_episodes`` episodes) as :func:`local_dataset_id`, reused by later runs. A dataset
+the user named is never replaced: if it is missing, that is the error.
 """
 
 from __future__ import annotations
@@ -16,11 +16,11 @@ import socket
 from tensordict import TensorDict
 from torchrl.envs import EnvBase, StepCounter, Transform
 
-from torchrl_modip.collect import collect
 from torchrl_modip.data import DatasetError, load_d4rl_hdf5, load_minari, load_robomimic_hdf5
 from torchrl_modip.data.loaders import check_minari_env
 from torchrl_modip.envs import make_env, task_info
 from torchrl_modip.training.config import TaskConfig
+from torchrl_modip.training.recording import collect
 
 
 def make_task_env(
