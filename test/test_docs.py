@@ -1,9 +1,11 @@
 """The README and docs/ stay true to the repository: the README's Python example is
 ``examples/custom_loop.py`` (which ``test_example.py`` runs), every relative link and anchor
-resolves, and no text names a machine's absolute paths."""
+resolves, no text names a machine's absolute paths, and the keys docs/faults.md says a resume
+may change are the library's list."""
 
 from __future__ import annotations
 
+import itertools
 import re
 import unicodedata
 from pathlib import Path
@@ -67,3 +69,22 @@ def test_readme_test_command_is_ci_s():
     commands = re.search(r"```bash\n(.*?)```", readme.split("## Set-up", 1)[1], flags=re.S)
     for line in commands.group(1).splitlines()[1:]:  # the venv line is the user's, not CI's
         assert line in ci, f".ci/run does not run the README's set-up command {line!r}"
+
+
+def expand_keys(pattern: str) -> list[str]:
+    """A config key as the docs write a family of them: ``{a,b}.{c,d}_every`` is four keys,
+    ``eval.*`` the section ``eval``."""
+    parts = re.split(r"\{([^}]*)\}", pattern.removesuffix(".*"))  # odd parts: alternatives
+    choices = [part.split(",") if i % 2 else [part] for i, part in enumerate(parts)]
+    return ["".join(combination) for combination in itertools.product(*choices)]
+
+
+def test_resume_keys_in_the_docs_are_the_library_list():
+    """docs/faults.md lists the keys a resume may change: exactly ``SAFE_ON_RESUME``."""
+    from torchrl_modip.training.setup import SAFE_ON_RESUME
+
+    faults = (ROOT / "docs" / "faults.md").read_text(encoding="utf-8")
+    row = next(line for line in faults.splitlines() if line.startswith("| `resume=true` with"))
+    listed = row.split("configuration; ", 1)[1].split(" are applied", 1)[0]
+    keys = [key for pattern in re.findall(r"`([^`]+)`", listed) for key in expand_keys(pattern)]
+    assert sorted(keys) == sorted(SAFE_ON_RESUME)

@@ -22,8 +22,9 @@ its own run directory under ``runs_root`` (Hydra's own job files go to ``multiru
 flags (``--help``, ``--cfg job``, ``--info``, tab completion) behave as in any Hydra app.
 
 ``resume=true`` continues a run with the configuration saved in its checkpoint. Overrides given
-with it are applied when they are safe to change in a running run (:data:`SAFE_ON_RESUME`:
-budgets, evaluation, cadence, logging); any other changed key is refused by name.
+with it are applied when they are safe to change in a running run
+(:data:`~torchrl_modip.training.setup.SAFE_ON_RESUME`: budgets, evaluation, cadence, logging);
+any other changed key is refused by name.
 
 No network, no data: when the task's *default* dataset is absent and cannot be downloaded, the
 run records a local one (:func:`~torchrl_modip.training.ensure_task_dataset`). A dataset named
@@ -63,23 +64,9 @@ from torchrl_modip.training.outputs import (
     lock_run_dir,
     resolve_run_dir,
 )
-from torchrl_modip.training.setup import load_pretrained
+from torchrl_modip.training.setup import SAFE_ON_RESUME, load_pretrained
 
 CONFIG_MODULE = "torchrl_modip.configs"
-# Keys a resumed run may change: how long it runs, how it is evaluated, logged and checkpointed,
-# and where its dataset is found. Everything else (sizes, losses, data, seed, device) is the run.
-SAFE_ON_RESUME = (
-    "online.total_steps",
-    "eval",
-    "offline.log_every",
-    "offline.checkpoint_every",
-    "online.log_every",
-    "online.checkpoint_every",
-    "logger",
-    "progress",
-    "task.dataset_root",
-    "online.ray_address",
-)
 # Keys that say which run to continue, and the config key each config-group choice sets.
 RUN_SELECTORS = ("resume", "run_dir", "runs_root")
 GROUP_KEYS = {"task": "task.name", "preset": "preset", "recipe": "recipe", "ablation": "ablation"}

@@ -1,7 +1,8 @@
 """What a :class:`~torchrl_modip.training.trainer.MODIPTrainer` is wired from: the checkpoint
-it starts from (``resume``, or ``init_from`` another run's model stage, checked here), the
-seeded parts built by :class:`~torchrl_modip.training.factories.Factories` with the agent's
-update attached, and the online collector."""
+it starts from (``resume``, with the keys a resume may change, or ``init_from`` another run's
+model stage, checked here), the seeded parts built by
+:class:`~torchrl_modip.training.factories.Factories` with the agent's update attached, and the
+online collector."""
 
 from __future__ import annotations
 
@@ -38,6 +39,20 @@ from torchrl_modip.training.outputs import (
 from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 from torchrl_modip.training.update import MODIPUpdate
 
+# Keys a resumed run may change: how long it runs, how it is evaluated, logged and checkpointed,
+# and where its dataset is found. Everything else (sizes, losses, data, seed, device) is the run.
+SAFE_ON_RESUME = (
+    "online.total_steps",
+    "eval",
+    "offline.log_every",
+    "offline.checkpoint_every",
+    "online.log_every",
+    "online.checkpoint_every",
+    "logger",
+    "progress",
+    "task.dataset_root",
+    "online.ray_address",
+)
 # What a run started from another run's model stage (init_from) may set differently: these act
 # only after that stage. Any other difference would contradict the networks it loads.
 AFTER_MODEL_STAGE = (
