@@ -12,6 +12,9 @@ whose episode ends starts the next episode not yet run, reset with that episode'
 warm-start plan (``planner_mean``, carried by each env's primer) is zeroed by that reset; an env
 with no episode left drops out of the stack. One env (``num_envs=1``) runs the episodes one after
 another as a single env always did, torch seeded per episode.
+
+:class:`RunEvaluator` is a MODIP training run's use of it: the policy alone, the frozen BC policy
+or the planner, on the run's eval envs with the run's seeds and episode count.
 """
 
 from __future__ import annotations
@@ -25,6 +28,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.envs import EnvBase
 from tqdm import tqdm
+
+from torchrl_modip.training.agent import MODIPAgent
+from torchrl_modip.training.config import TrainConfig
+from torchrl_modip.training.factories import EVAL_SEED_OFFSET
+from torchrl_modip.training.timing import Timer
 
 # Envs stepped together by default: all of an evaluation's episodes, up to this many (a
 # robosuite env holds about 105 MB, so 16 hold about 1.7 GB; a MuJoCo env under 1 MB).
@@ -229,3 +237,48 @@ def _run_batched(policy, envs, episodes, max_steps, seed, bar):
                 idle.append(row.select(*keys))
         running = still
     return returns, successes, lengths
+
+
+class RunEvaluator:
+    """The evaluations of one training run: ``evaluator(mode)`` runs the policy alone
+    (``"policy"``; the frozen BC policy with ``bc=True``) or ``planner`` (``"planner"``) on
+    ``envs``, deterministic, seeded ``cfg.seed + EVAL_SEED_OFFSET``, timed as ``eval_s``; the
+    agent is back in train mode afterwards."""
+
+    def __init__(
+        self, cfg: TrainConfig, agent: MODIPAgent, planner: Callable, envs: EvalEnvs, timer: Timer
+    ):
+        self.cfg, self.agent, self.planner, self.envs, self.timer = cfg, agent, planner, envs, timer
+
+    def __call__(self, mode: str, *, bc: bool = False) -> EvalResult:
+        cfg = self.cfg
+        policy = self.planner if mode == "planner" else self.agent.policy(bc=bc)
+        name = "bc" if bc else mode
+        episodes = cfg.eval.episodes or cfg.task.eval_episodes
+        self.agent.eval()
+        try:
+            with self.timer("eval_s"):
+                return evaluate(
+                    policy,
+                    self.envs.get(episodes),
+                    episodes,
+                    sparse=cfg.task.sparse,
+                    max_steps=cfg.task.max_episode_steps,
+                    seed=cfg.seed + EVAL_SEED_OFFSET,
+                    progress=cfg.progress,
+                    desc=f"eval {name}",
+                )
+        finally:
+            self.agent.train()
+
+    def every_mode(self) -> tuple[dict, dict[str, float]]:
+        """Each of ``eval.modes`` once: ``({mode: summary}, {scalar name: value})``."""
+        summaries, metrics = {}, {}
+        for mode in self.cfg.eval.modes:
+            result = self(mode)
+            summaries[mode] = result.summary()
+            metrics[f"{mode}_metric"] = result.metric
+            metrics[f"{mode}_return"] = result.return_mean
+            if self.cfg.task.sparse:
+                metrics[f"{mode}_success_rate"] = result.success_rate
+        return summaries, metrics

@@ -1,4 +1,5 @@
-"""The run directory: layout, TorchRL logger, ``results.json`` and ``learning_curve.png``.
+"""The run directory: layout, checkpoint writes, TorchRL logger, ``results.json`` and
+``learning_curve.png``.
 
 Layout of one run::
 
@@ -42,6 +43,7 @@ from torchrl.record.loggers import Logger, generate_exp_name, get_logger
 from torchrl.record.loggers.mlflow import MLFlowLogger
 
 from torchrl_modip.runtime import RunStopped
+from torchrl_modip.training.checkpoint import save_checkpoint
 from torchrl_modip.training.config import ConfigError, TrainConfig
 
 CHECKPOINT = Path("checkpoints") / "last.pt"
@@ -171,6 +173,20 @@ def checkpoint_note(path: Path, kept: str = "is intact") -> str:
     return f"no checkpoint was written yet ({path} does not exist)"
 
 
+def save_run_checkpoint(state: dict, run_dir: Path) -> Path:
+    """Atomically write ``state`` to ``<run_dir>/checkpoints/last.pt``, the checkpoint before it
+    kept as ``previous.pt``; a failed write stops the run (:class:`RunStopped`, code 1)."""
+    path = run_dir / CHECKPOINT
+    try:
+        return save_checkpoint(state, path, previous=run_dir / PREVIOUS_CHECKPOINT)
+    except OSError as err:
+        raise RunStopped(
+            f"error: cannot write checkpoint {path} ({err.strerror or err}); "
+            f"{checkpoint_note(path)}: free space or fix permissions, then resume=true",
+            1,
+        ) from err
+
+
 @contextmanager
 def stop_on_full_disk(checkpoint: Path) -> Iterator[None]:
     """A write that fails for want of room (disk full, quota, file-size limit), anywhere in the
@@ -288,6 +304,16 @@ def close_logger(logger: Logger | None) -> None:
         logger.close()
 
 
+def start_logger(cfg: TrainConfig, run_dir: Path, ckpt: dict | None) -> Logger | None:
+    """The run's logger: a resumed run continues its checkpoint's; a new run (also one started
+    from another run's model stage) first gets its directory and ``config.yaml``."""
+    if cfg.resume:
+        return make_logger(cfg, run_dir, ckpt.get("logger"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_config(cfg, run_dir)
+    return make_logger(cfg, run_dir)
+
+
 def _rewrite_csv(logger: Logger, state: dict) -> None:
     """Resume: make every CSV file hold exactly the rows logged up to the checkpoint.
 
@@ -351,6 +377,16 @@ def run_results(cfg: TrainConfig, state: Any, run_dir: Path) -> dict:
         ],
         "run_dir": str(run_dir),
     }
+
+
+def write_final_outputs(cfg: TrainConfig, state: Any, run_dir: Path) -> dict:
+    """``results.json`` and ``learning_curve.png`` of a finished run (a full disk stops it with
+    one line, its checkpoint intact); returns the results."""
+    results = run_results(cfg, state, run_dir)
+    with stop_on_full_disk(run_dir / CHECKPOINT):
+        write_results(run_dir, results)
+        plot_learning_curve(run_dir, state.history, state.bc_eval, results["metric"])
+    return results
 
 
 def mean_metrics(logs: dict[str, list]) -> dict[str, float]:

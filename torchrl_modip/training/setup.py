@@ -23,8 +23,10 @@ from torchrl_modip.runtime import resolve_precision
 from torchrl_modip.training.agent import MODIPAgent
 from torchrl_modip.training.checkpoint import (
     CheckpointError,
+    check_same_dataset,
     load_checkpoint,
     load_checkpoint_or_previous,
+    set_rng_state,
 )
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import ConfigError, TaskConfig, TrainConfig, key_within
@@ -36,6 +38,7 @@ from torchrl_modip.training.outputs import (
     PREVIOUS_CHECKPOINT,
     break_hard_links,
 )
+from torchrl_modip.training.state import TrainState
 from torchrl_modip.training.tasks import load_task_dataset, make_task_env
 from torchrl_modip.training.update import MODIPUpdate
 
@@ -170,6 +173,26 @@ def load_training_state(agent: MODIPAgent, ckpt: dict, cfg: TrainConfig) -> None
         agent_state = {k: agent_state[k] for k in ("world_model", "critic")}
     agent.load_agent_state(agent_state)
     agent.updater.load_state_dict(ckpt, policy=not other_actor)
+
+
+def start_state(cfg: TrainConfig, ckpt: dict | None, parts: Parts, checkpoint: Path) -> TrainState:
+    """The counters a run starts from: fresh, or ``ckpt``'s, its networks, optimizers, online
+    buffer and RNG states loaded into ``parts``. A resume refuses other data than ``checkpoint``
+    was trained on; a finished run given a larger ``online.total_steps`` goes back online."""
+    if cfg.resume:
+        check_same_dataset(ckpt, parts.dataset_fingerprint, cfg.task.dataset, checkpoint)
+    if ckpt is None:
+        return TrainState(stage="model" if cfg.offline.pretrain else "bc")
+    load_training_state(parts.agent, ckpt, cfg)
+    saved = dict(ckpt["state"])
+    # Checkpoints from before the loop kept "next ..." counters; episode ids are the buffer's.
+    ckpt["buffer"].setdefault("next_episode", saved.get("next_episode", 0))
+    state = TrainState.from_checkpoint(saved)
+    parts.buffer.load_state_dict(ckpt["buffer"])
+    set_rng_state(ckpt["rng"])
+    if state.stage == "done" and state.env_steps < cfg.online.total_steps:
+        state.stage = "online"  # a finished run extended by a larger budget
+    return state
 
 
 def make_collect_env(task: TaskConfig, seed: int, primer: Transform) -> EnvBase:

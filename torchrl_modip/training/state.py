@@ -27,3 +27,10 @@ class TrainState:
         counters, now the buffer's) are dropped."""
         known = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in saved.items() if k in known})
+
+    def where(self) -> str:
+        """The run's position, as a stop message names it."""
+        step = (
+            f"env step {self.env_steps}" if self.stage == "online" else f"update {self.stage_step}"
+        )
+        return f"stage {self.stage}, {step}"

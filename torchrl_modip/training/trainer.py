@@ -1,10 +1,9 @@
 """MODIP's training procedure (paper Sec. 4, App. C-D): offline pretraining, then online
 fine-tuning with the DP-guided planner as the collecting policy.
 
-Stages, in order, each resumable from a checkpoint taken inside it:
-
 The update maths is the agent's (:class:`~torchrl_modip.training.update.MODIPUpdate`, reached
-as ``MODIPAgent.update_model`` / ``update_bc`` / ``update``); this module is the loop.
+as ``MODIPAgent.update_model`` / ``update_bc`` / ``update``); this module is the loop, its
+cadences, checkpoints and logs. Stages, in order, each resumable from a checkpoint taken inside it:
 
 1. ``model``: world model + critic on offline slices with :class:`MODIPLoss` (Eq. (3)), EMA
    targets by ``SoftUpdate``. Skipped by the ``offline.pretrain=false`` ablation.
@@ -55,47 +54,36 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from torchrl_modip.runtime import RunStopped
-from torchrl_modip.training.checkpoint import (
-    CHECKPOINT_VERSION,
-    check_same_dataset,
-    copy_file,
-    rng_state,
-    save_checkpoint,
-    set_rng_state,
-)
+from torchrl_modip.training.checkpoint import CHECKPOINT_VERSION, copy_file, rng_state
 from torchrl_modip.training.collection import OnlineCollector
 from torchrl_modip.training.config import TrainConfig
-from torchrl_modip.training.evaluation import EvalResult, evaluate
-from torchrl_modip.training.factories import EVAL_SEED_OFFSET as _EVAL_SEED_OFFSET
+from torchrl_modip.training.evaluation import RunEvaluator
 from torchrl_modip.training.factories import Factories
 from torchrl_modip.training.guards import RunGuard
 from torchrl_modip.training.outputs import (
     CHECKPOINT,
     PRETRAINED_CHECKPOINT,
-    PREVIOUS_CHECKPOINT,
     check_writable,
-    checkpoint_note,
     close_logger,
     lock_run_dir,
     log_scalars,
-    make_logger,
     mean_metrics,
-    plot_learning_curve,
     resolve_run_dir,
     run_results,
+    save_run_checkpoint,
+    start_logger,
     stop_on_full_disk,
     warn_skipped,
-    write_config,
+    write_final_outputs,
     write_results,
 )
 from torchrl_modip.training.setup import (
-    load_training_state,
     make_collector,
     make_parts,
     open_checkpoint,
     seed_everything,
+    start_state,
 )
-from torchrl_modip.training.state import TrainState
 from torchrl_modip.training.timing import Timer, due
 from torchrl_modip.training.update import REG_TARGET_KEY
 
@@ -137,22 +125,12 @@ class MODIPTrainer:
         parts = make_parts(cfg, factories or Factories(), dataset)
         self.agent, self.buffer, self.eval_env, self.eval_envs, self.eval_planner = parts[:5]
         self.dataset_fingerprint = parts.dataset_fingerprint
-        if cfg.resume:  # a resume refuses other data than its checkpoint was trained on
-            check_same_dataset(
-                ckpt, self.dataset_fingerprint, cfg.task.dataset, self.run_dir / CHECKPOINT
-            )
-        self.state = TrainState(stage="model" if cfg.offline.pretrain else "bc")
-        if ckpt is not None:
-            self._load(ckpt)
-            if self.state.stage == "done" and self.state.env_steps < cfg.online.total_steps:
-                self.state.stage = "online"  # a finished run extended by a larger budget
-        if cfg.resume:
-            self.logger = make_logger(cfg, self.run_dir, ckpt.get("logger"))
-        else:  # a new run, also one that starts from another run's model stage
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            write_config(cfg, self.run_dir)
-            self.logger = make_logger(cfg, self.run_dir)
+        self.state = start_state(cfg, ckpt, parts, self.run_dir / CHECKPOINT)
+        self.logger = start_logger(cfg, self.run_dir, ckpt)
         self.timer = Timer(self.state.timings)
+        self.evaluator = RunEvaluator(
+            cfg, self.agent, self.eval_planner, self.eval_envs, self.timer
+        )
         self._guard = RunGuard(self.run_dir / CHECKPOINT, cfg.optim.max_nonfinite)
 
     # ------------------------------------------------------------------ public
@@ -179,7 +157,7 @@ class MODIPTrainer:
                     if self.state.stage == "bc":  # the model stage's end, for init_from
                         copy_file(self.run_dir / CHECKPOINT, self.run_dir / PRETRAINED_CHECKPOINT)
                     self._stop_if_signalled(saved=True)
-            return self._finish()
+            return write_final_outputs(self.cfg, self.state, self.run_dir)
         except RunStopped as stop:
             print(stop, file=sys.stderr)
             raise
@@ -203,24 +181,11 @@ class MODIPTrainer:
             "dataset_fingerprint": self.dataset_fingerprint,  # resume refuses other data
             "logger": None if self.logger is None else self.logger.state_dict(),
         }
-        path = self.run_dir / CHECKPOINT
-        try:
-            return save_checkpoint(state, path, previous=self.run_dir / PREVIOUS_CHECKPOINT)
-        except OSError as err:
-            raise RunStopped(
-                f"error: cannot write checkpoint {path} ({err.strerror or err}); "
-                f"{checkpoint_note(path)}: free space or fix permissions, then resume=true",
-                1,
-            ) from err
+        return save_run_checkpoint(state, self.run_dir)
 
     def _stop_if_signalled(self, *, saved: bool = False) -> None:
         """At a step boundary: after SIGTERM/SIGINT, checkpoint (unless just ``saved``) and stop."""
-        where = f"stage {self.state.stage}, " + (
-            f"env step {self.state.env_steps}"
-            if self.state.stage == "online"
-            else f"update {self.state.stage_step}"
-        )
-        self._guard.stop_if_signalled(where, None if saved else self.save)
+        self._guard.stop_if_signalled(self.state.where(), None if saved else self.save)
 
     def _record(self, logs: dict[str, list], metrics: dict) -> None:
         """Keep an update's metrics for the next log line and count a skipped update."""
@@ -265,12 +230,12 @@ class MODIPTrainer:
     def _eval_bc(self) -> None:
         """Freeze the cloned DP as the BC policy and evaluate it (and the planner) at step 0."""
         self.agent.freeze_bc()
-        bc = self._evaluate("policy", bc=True)
+        bc = self.evaluator("policy", bc=True)
         self.state.bc_eval = bc.summary()
         log_scalars(self.logger, "eval", {"bc_metric": bc.metric, "bc_return": bc.return_mean}, 0)
         entry = {"env_steps": 0, "policy": self.state.bc_eval}
         if "planner" in self.cfg.eval.modes:
-            planner = self._evaluate("planner")
+            planner = self.evaluator("planner")
             entry["planner"] = planner.summary()
             log_scalars(self.logger, "eval", {"planner_metric": planner.metric}, 0)
         self.state.history.append(entry)
@@ -369,60 +334,11 @@ class MODIPTrainer:
         metrics.update(skipped_updates=self.state.skipped_updates, env_errors=self.state.env_errors)
         return metrics | self.timer.rates()
 
-    # ------------------------------------------------------------------ evaluation
-    def _evaluate(self, mode: str, *, bc: bool = False) -> EvalResult:
-        cfg = self.cfg
-        policy = self.eval_planner if mode == "planner" else self.agent.policy(bc=bc)
-        name = "bc" if bc else mode
-        episodes = cfg.eval.episodes or cfg.task.eval_episodes
-        self.agent.eval()
-        try:
-            with self.timer("eval_s"):
-                return evaluate(
-                    policy,
-                    self.eval_envs.get(episodes),
-                    episodes,
-                    sparse=cfg.task.sparse,
-                    max_steps=cfg.task.max_episode_steps,
-                    seed=cfg.seed + _EVAL_SEED_OFFSET,
-                    progress=cfg.progress,
-                    desc=f"eval {name}",
-                )
-        finally:
-            self.agent.train()
-
     def _eval_online(self) -> None:
-        entry = {"env_steps": self.state.env_steps}
-        metrics = {}
-        for mode in self.cfg.eval.modes:
-            result = self._evaluate(mode)
-            entry[mode] = result.summary()
-            metrics[f"{mode}_metric"] = result.metric
-            metrics[f"{mode}_return"] = result.return_mean
-            if self.cfg.task.sparse:
-                metrics[f"{mode}_success_rate"] = result.success_rate
-        self.state.history.append(entry)
+        summaries, metrics = self.evaluator.every_mode()
+        self.state.history.append({"env_steps": self.state.env_steps, **summaries})
         log_scalars(self.logger, "eval", metrics, self.state.env_steps)
         write_results(self.run_dir, run_results(self.cfg, self.state, self.run_dir))
-
-    # ------------------------------------------------------------------ plumbing
-    def _finish(self) -> dict:
-        results = run_results(self.cfg, self.state, self.run_dir)
-        with stop_on_full_disk(self.run_dir / CHECKPOINT):
-            write_results(self.run_dir, results)
-            plot_learning_curve(
-                self.run_dir, self.state.history, self.state.bc_eval, results["metric"]
-            )
-        return results
-
-    def _load(self, ckpt: dict) -> None:
-        load_training_state(self.agent, ckpt, self.cfg)
-        saved = dict(ckpt["state"])
-        # Checkpoints from before the loop kept "next ..." counters; episode ids are the buffer's.
-        ckpt["buffer"].setdefault("next_episode", saved.get("next_episode", 0))
-        self.state = TrainState.from_checkpoint(saved)
-        self.buffer.load_state_dict(ckpt["buffer"])
-        set_rng_state(ckpt["rng"])
 
 
 def train(cfg: TrainConfig, **kwargs) -> dict:
