@@ -195,6 +195,9 @@ def test_evaluate_replaces_planner_settings_and_diagnose_reads_the_critic(
     assert report["states"] == 50
     for head in ("value", "q"):
         assert -1.0 <= report[head]["spearman"] <= 1.0 and math.isfinite(report[head]["mean"])
+    term = report["termination"]  # hopper fails by terminating: the checkpoint has the head
+    assert term["terminal_steps"] > 0 and 0.0 <= term["recall"] <= 1.0
+    assert 0.0 <= term["false_alarm"] <= 1.0
 
 
 def test_diagnose_planner_scores_candidates_against_restored_simulator_rollouts(

@@ -902,6 +902,7 @@ def test_every_planner_setting_reaches_the_planner_by_name():
         "policy_only": True,
         "exploration_std": 0.3,
         "score_norm": True,
+        "termination": False,
     }
     heads = {"pessimism": 2.0, "prior_fallback": 1.0}  # read the V heads: terminal "value"
     assert set(changed) | set(heads) == set(defaults.planner_kwargs())

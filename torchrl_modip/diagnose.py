@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from torchrl_modip.cli import parse_key_values, positive_int, run_main
+from torchrl_modip.stats import pearson, spearman
 from torchrl_modip.training import load_agent
 from torchrl_modip.training.tasks import load_task_dataset
 
@@ -58,24 +59,6 @@ def discounted_returns(
         to_end += 1
         returns[t], complete[t] = running, not truncated or to_end > margin
     return returns, complete
-
-
-def pearson(x: np.ndarray, y: np.ndarray) -> float:
-    """NaN where either side is constant (a correlation is undefined there)."""
-    if np.ptp(x) == 0 or np.ptp(y) == 0:
-        return float("nan")
-    return float(np.corrcoef(x, y)[0, 1])
-
-
-def _average_ranks(v: np.ndarray) -> np.ndarray:
-    """Ranks with ties sharing their mean rank: sparse returns and success logits tie often."""
-    values, inverse, counts = np.unique(v, return_inverse=True, return_counts=True)
-    first = np.concatenate(([0], np.cumsum(counts)[:-1]))
-    return (first + (counts - 1) / 2.0)[inverse.reshape(-1)]
-
-
-def spearman(x: np.ndarray, y: np.ndarray) -> float:
-    return pearson(_average_ranks(np.asarray(x)), _average_ranks(np.asarray(y)))
 
 
 def _correlations(target: np.ndarray, estimate: np.ndarray) -> dict[str, float]:

@@ -44,9 +44,9 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_modip.cli import positive_int, run_checkpoint_main
-from torchrl_modip.diagnose import pearson, spearman
 from torchrl_modip.envs import make_gym_env, task_info
 from torchrl_modip.modules import get_chunk_policy
+from torchrl_modip.stats import pearson, spearman
 from torchrl_modip.training import load_agent
 
 USAGE = (

@@ -32,7 +32,9 @@ class LatentWorldModel(TensorDictModuleBase):
     ``termination=True`` adds TD-MPC2's termination head ``z' -> logit P(terminated)``
     (``latent -> 512 -> 512 -> 1``), for tasks whose episodes end on a failure (Hopper and
     Walker2d fall): the planner stops adding rewards and the terminal value of an imagined
-    rollout once it predicts a termination (:meth:`terminates`). The paper's model has none.
+    rollout once it predicts a termination (:meth:`terminates`). Its last layer is
+    zero-initialised (TD-MPC2's is not), so an untrained head predicts none rather than a
+    termination at a random half of the latents. The paper's model has none.
 
     As a TensorDict module, ``forward`` reads ``"observation"`` and writes ``"latent"`` (so it
     composes in a ``TensorDictSequential``, e.g. in front of a latent-conditioned actor).
@@ -82,7 +84,10 @@ class LatentWorldModel(TensorDictModuleBase):
         self.dynamics = mlp(za, [mlp_dim, mlp_dim], latent_dim, out_act=SimNorm(simnorm_dim))
         self.reward_head = mlp(za, [mlp_dim, mlp_dim], 1)
         zero_init_(self.reward_head[-1])
-        self.termination_head = mlp(latent_dim, [mlp_dim, mlp_dim], 1) if termination else None
+        self.termination_head = None
+        if termination:
+            self.termination_head = mlp(latent_dim, [mlp_dim, mlp_dim], 1)
+            zero_init_(self.termination_head[-1])  # logit 0: no termination predicted untrained
 
     def encode(self, obs: Tensor) -> Tensor:
         """z = h_η(s): ``[..., obs_dim] -> [..., latent_dim]``."""
