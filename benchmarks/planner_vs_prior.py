@@ -50,6 +50,16 @@ VARIANTS: dict[str, dict[str, object]] = {
     "sample_norm_n4": {"planner.readout": "sample", "planner.score_norm": True,
                        "planner.temperature": 0.5, "planner.num_samples": 4,
                        "planner.num_prior_samples": 4, "planner.num_elites": 4},
+    # sample_norm scoring with the predicted rewards only (no terminal V), and with H = 1
+    "sample_norm_rewards_only": {"planner.readout": "sample", "planner.score_norm": True,
+                                 "planner.temperature": 0.5, "planner.terminal": "none"},
+    "sample_norm_h1": {"planner.readout": "sample", "planner.score_norm": True,
+                       "planner.temperature": 0.5, "planner.horizon": 1},
+    # the terminal V_β (the data's behaviour value; a run with model.behaviour_value=true): with
+    # the checkpoint's elite mean, and with sample_norm's selection
+    "behaviour": {"planner.terminal": "behaviour_value"},
+    "behaviour_sample_norm": {"planner.readout": "sample", "planner.score_norm": True,
+                              "planner.temperature": 0.5, "planner.terminal": "behaviour_value"},
     # every proposal an elite, uniform weights, one executed: the DP alone by construction
     "uniform_draw": {"planner.readout": "sample", "planner.temperature": 1e-9,
                      "planner.num_elites": "num_samples"},
@@ -91,9 +101,16 @@ def run(
 ) -> dict:
     agent, cfg = load_agent(checkpoint, "cpu")
     cfg = cfg.replace(**(planner or {}))
-    primer = agent.planner(cfg.planner).make_primer()
-    envs = EvalEnvs(lambda: make_task_env(cfg.task, seed=seed, primer=primer), num_envs)
-    env = envs.get(episodes)  # all episodes together, one policy call per step
+    envs = {}  # per planner horizon: the primer carries a warm start of H steps
+
+    def env_for(planner_cfg):
+        if planner_cfg.horizon not in envs:
+            primer = agent.planner(planner_cfg).make_primer()
+            make = EvalEnvs(lambda: make_task_env(cfg.task, seed=seed, primer=primer), num_envs)
+            envs[planner_cfg.horizon] = make.get(episodes)  # one policy call per step
+        return envs[planner_cfg.horizon]
+
+    env = env_for(cfg.planner)
     task = dict(sparse=cfg.task.sparse, max_steps=cfg.task.max_episode_steps, seed=seed)
     results, rows = {}, []
     start = time.perf_counter()
@@ -107,7 +124,7 @@ def run(
             settings["planner.num_elites"] = cfg.planner.num_samples
         planner_cfg = cfg.replace(**settings).planner
         policy = agent.planner(planner_cfg, exploration_std=0.0)
-        res = evaluate(policy, env, episodes, **task, progress=True, desc=name)
+        res = evaluate(policy, env_for(planner_cfg), episodes, **task, progress=True, desc=name)
         x = np.asarray(res.successes if cfg.task.sparse else res.returns, dtype=float)
         diff = x - base
         rate = float(policy.prior_fallback_count) / max(int(policy.plan_count), 1)

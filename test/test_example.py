@@ -246,11 +246,12 @@ def test_planner_vs_prior_pairs_the_planner_with_the_dp_on_the_same_seeds(
     import planner_vs_prior
 
     out = tmp_path / "step0.json"
-    args = [pretrained_checkpoint, "episodes=3", "variants=uniform_draw,sample_norm_fallback"]
+    variants = "variants=uniform_draw,sample_norm_fallback,sample_norm_h1"  # h1: its own primer
+    args = [pretrained_checkpoint, "episodes=3", variants]
     assert planner_vs_prior.main([*args, f"out={out}", "planner.prior_fallback=1e9"]) == 0
     report = json.loads(out.read_text())
     results = report["results"]
-    assert set(results) == {"dp", "uniform_draw", "sample_norm_fallback"}
+    assert set(results) == {"dp", "uniform_draw", "sample_norm_fallback", "sample_norm_h1"}
     assert report["num_envs"] == 3 and all(len(r["returns"]) == 3 for r in results.values())
     # the command line's planner settings hold where a variant does not set its own
     assert results["uniform_draw"]["prior_fallback_rate"] == 1.0

@@ -607,14 +607,15 @@ def test_bc_set_keys():
         loss.set_keys(observation="obs")
 
 
-def _bandit_value(steps: int = 1000, **reading) -> float:
+def _bandit_value(steps: int = 1000, behaviour_value: bool = False, **reading):
     """V learned on a one-state bandit: reward = action ~ U[-1, 1] (the behaviour), gamma = 0.5.
 
-    V* = max_a r / (1 - gamma) = 2; the behaviour policy's value is 0.
+    V* = max_a r / (1 - gamma) = 2; the behaviour policy's value is 0. With ``behaviour_value``
+    also V_β's: ``(V, V_β)``.
     """
     torch.manual_seed(0)
     world_model = LatentWorldModel(2, 1, latent_dim=LATENT, enc_dim=16, mlp_dim=16)
-    critic = Critic(LATENT, 1, mlp_dim=64)
+    critic = Critic(LATENT, 1, mlp_dim=64, behaviour_value=behaviour_value)
     loss = MODIPLoss(world_model, critic, gamma=0.5, value_coef=1.0, **reading)
     updater = SoftUpdate(loss, tau=0.05)
     optim = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=1e-3)
@@ -638,7 +639,9 @@ def _bandit_value(steps: int = 1000, **reading) -> float:
         optim.step()
         updater.step()
     with torch.no_grad():
-        return critic.value(world_model.encode(obs[:1, 0])).item()
+        z = world_model.encode(obs[:1, 0])
+        value = critic.value(z).item()
+        return (value, critic.behaviour_value(z).item()) if behaviour_value else value
 
 
 def test_value_advantage_reading_learns_optimal_value():
@@ -649,6 +652,40 @@ def test_value_advantage_reading_learns_optimal_value():
     """
     value = _bandit_value()
     assert abs(value - 2.0) <= 0.125 * 2.0, value
+
+
+def test_behaviour_value_learns_the_data_policys_value_beside_the_optimal_one():
+    """On the same bandit, the AFU heads learn V* = 2 and the V_β head the behaviour's 0."""
+    value, behaviour = _bandit_value(behaviour_value=True)
+    assert abs(value - 2.0) <= 0.125 * 2.0, value
+    assert abs(behaviour) <= 0.2, behaviour
+
+
+def test_behaviour_value_loss_by_hand_and_what_it_trains():
+    """``loss_behaviour_value``: ``value_coef`` times the MSE of V_β(h(s)) to
+    ``r + gamma (1 - d) Vbar_β(hbar(s'))``, training the V_β head only."""
+    world_model, _ = _models()
+    critic = _perturb_(Critic(LATENT, ACT, mlp_dim=MLP, behaviour_value=True))
+    loss = MODIPLoss(world_model, critic, gamma=0.9, value_coef=0.3)
+    last = str(len(critic.vb_net) - 1)
+    with torch.no_grad():  # the EMA copy differs from the online head
+        loss.target_critic_params["vb_net", last, "bias"].add_(1.0)
+    td = _slice(horizon=1, terminated=torch.rand(B, 1, 1) < 0.5)
+    out = loss(td)
+    assert set(out.keys()) == set(loss.out_keys) and "loss_behaviour_value" in loss.out_keys
+    with torch.no_grad():
+        target_head = copy.deepcopy(critic.vb_net)
+        target_head[-1].bias.add_(1.0)
+        bootstrap = target_head(world_model.encode(td["next", "observation"][:, 0]))
+        alive = 1 - td["next", "terminated"][:, 0].float()
+        y = td["next", "reward"][:, 0] + 0.9 * alive * bootstrap
+        value = critic.behaviour_value(world_model.encode(td["observation"][:, 0]))
+        expected = 0.3 * ((value - y) ** 2).mean()
+    torch.testing.assert_close(out["loss_behaviour_value"], expected)
+    grads = _grads_by_group(loss, out["loss_behaviour_value"])
+    for group, norms in grads.items():
+        assert all((n > 0) == (group == "vb_net") for n in norms), group
+    assert "loss_behaviour_value" not in MODIPLoss(*_models())(td).keys()
 
 
 def test_sparse_reward_counts_subtasks_on_one_scale():

@@ -571,6 +571,8 @@ PRIORS = ["diffusion actor", "gaussian actor", "gaussian", None]
 )
 def test_modip_modules_in_every_mode(prior_kind, terminal):
     wm, critic, _ = _small_modules()
+    if terminal == "behaviour_value":
+        critic = Critic(10, 6, mlp_dim=32, behaviour_value=True)
     prior = {
         "diffusion actor": make_diffusion_actor(
             10, 6, hidden=16, blocks=1, emb_dim=8, in_key="latent"
@@ -654,6 +656,36 @@ def test_termination_head_ends_imagined_rewards_and_values(fused, terminal):
         z = wm.encode(obs).repeat_interleave(3, dim=0)
         first = wm.reward(z, seqs.reshape(15, 4, 6)[:, 0]).view(5, 3)
     torch.testing.assert_close(always, first)
+
+
+@pytest.mark.parametrize("fused", [False, True])
+def test_behaviour_value_terminal_scores_rewards_plus_v_beta(fused):
+    """``terminal="behaviour_value"``: Eq. (6) with V_β(z_H) in place of V(z_H); a critic
+    without the head is refused at construction."""
+    wm, _, prior = _small_modules()
+    critic = Critic(10, 6, mlp_dim=32, behaviour_value=True)
+    for head in [*critic.v_nets, critic.vb_net]:
+        head[-1].reset_parameters()
+    spec = Bounded(-1.0, 1.0, shape=(6,))
+    generator = torch.Generator().manual_seed(1)
+    obs = torch.randn(5, 17, generator=generator)
+    seqs = torch.rand(5, 3, 4, 6, generator=generator) * 2 - 1
+
+    def scores(terminal):
+        planner = DPGuidedMPPIPlanner(
+            wm, critic, spec, prior=prior, terminal=terminal, fused=fused, gamma=0.9
+        )
+        return planner.score(obs, seqs)
+
+    with torch.no_grad():
+        z = wm.encode(obs).repeat_interleave(3, dim=0)
+        rewards, z_end, _ = _protocol_rollout(wm, critic, z, seqs.reshape(15, 4, 6).transpose(0, 1))
+        ret = (0.9 ** torch.arange(4.0)).unsqueeze(1).mul(rewards).sum(0)
+        expected = ret + 0.9**4 * critic.behaviour_value(z_end).squeeze(-1)
+    torch.testing.assert_close(scores("behaviour_value"), expected.view(5, 3))
+    assert not torch.allclose(scores("value"), expected.view(5, 3))
+    with pytest.raises(ValueError, match="behaviour_value=True"):
+        DPGuidedMPPIPlanner(wm, Critic(10, 6, mlp_dim=32), spec, terminal="behaviour_value")
 
 
 def test_bfloat16_keeps_rewards_and_values_in_float32():

@@ -101,6 +101,7 @@ def test_config_defaults_are_appendix_d():
         ({"planner": {"num_samples": "abc"}}, "planner.num_samples"),
         ({"planner": {"terminal": "x"}}, "planner.terminal"),
         ({"planner": {"readout": "median"}}, "planner.readout"),
+        ({"planner": {"terminal": "behaviour_value"}}, "planner.terminal"),
         ({"optim": {"lr": -1}}, "optim.lr"),
         ({"planner": {"nope": 1}}, "planner.nope"),
         ({"offline": {"pretrain": "yes"}}, "offline.pretrain"),

@@ -13,9 +13,10 @@ compares ``min_j V_j(h(s))`` (the planner's terminal value) and ``Q(h(s), a)`` w
 discounted Monte-Carlo return of the rest of the episode. States whose episode was truncated
 (not terminated) within ``log(0.05) / log(gamma)`` steps are left out: their return misses a
 tail worth more than 5 %. Prints one JSON line: the counts, the means and the rank (Spearman)
-and linear (Pearson) correlations. With a termination head, also how often it predicts the
-termination one imagined step ahead (``next(h(s), a)``) at every terminal step of the data
-(``recall``) and at the sampled states that did not terminate (``false_alarm``).
+and linear (Pearson) correlations (for V_β too, with a V_β head). With a termination head,
+also how often it predicts the termination one imagined step ahead (``next(h(s), a)``) at
+every terminal step of the data (``recall``) and at the sampled states that did not terminate
+(``false_alarm``).
 """
 
 from __future__ import annotations
@@ -99,6 +100,9 @@ def run(checkpoint: str, *, states: int = 20_000, seed: int = 0, device: str = "
         "value": _correlations(target, value),
         "q": _correlations(target, q),
     }
+    if agent.critic.has_behaviour_value:
+        behaviour = agent.critic.behaviour_value(z).squeeze(-1).double().cpu().numpy()
+        summary["behaviour_value"] = _correlations(target, behaviour)
     if agent.world_model.termination_head is not None:
         summary["termination"] = _termination_rates(agent.world_model, data, idx, device)
     return summary

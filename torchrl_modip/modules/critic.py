@@ -1,4 +1,5 @@
-"""Policy-independent critic: Q_ω(z,a), two V_ψi(z), two A_ζi(z,a) (Sec. 4.4, Appendix B)."""
+"""Policy-independent critic: Q_ω(z,a), two V_ψi(z), two A_ζi(z,a) (Sec. 4.4, Appendix B), and
+optionally a behaviour value V_β(z)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,12 @@ class Critic(TensorDictModuleBase):
     planner's terminal consistent with what the critic was trained on and guards against
     model exploitation of an over-estimating head. ``value_reduce="mean"`` is available.
 
+    ``behaviour_value=True`` adds a sixth head, ``behaviour_value(z)`` = V_β: the value of the
+    policy that made the data, trained by plain TD(0) regression (``MODIPLoss``), beside the
+    AFU heads, whose V learns the best value the data's actions allow. A planner that ranks
+    draws of a DP cloned from that data by rewards plus V_β makes one step of policy improvement
+    over the DP (``terminal="behaviour_value"``; docs/design.md, "Which value ends a plan").
+
     TensorDict face: reads ``"latent"``, ``"action"``; writes ``"state_action_value"`` (Q) and
     ``"state_value"`` (``value(z)``).
 
@@ -45,6 +52,8 @@ class Critic(TensorDictModuleBase):
         >>> td = critic(TensorDict(latent=z, action=a, batch_size=[8]))
         >>> td["state_action_value"].shape, td["state_value"].shape
         (torch.Size([8, 1]), torch.Size([8, 1]))
+        >>> Critic(50, 3, mlp_dim=64, behaviour_value=True).behaviour_value(z).shape
+        torch.Size([8, 1])
     """
 
     def __init__(
@@ -54,6 +63,7 @@ class Critic(TensorDictModuleBase):
         *,
         mlp_dim: int = 512,
         value_reduce: str = "min",
+        behaviour_value: bool = False,
     ):
         super().__init__()
         if value_reduce not in ("min", "mean"):
@@ -71,6 +81,11 @@ class Critic(TensorDictModuleBase):
         self.q_net = head(za)
         self.v_nets = nn.ModuleList([head(latent_dim) for _ in range(2)])
         self.a_nets = nn.ModuleList([head(za) for _ in range(2)])
+        self.vb_net = head(latent_dim) if behaviour_value else None
+
+    @property
+    def has_behaviour_value(self) -> bool:
+        return self.vb_net is not None
 
     def q(self, z: Tensor, a: Tensor) -> Tensor:
         """Q_ω(z, a): ``[..., 1]``."""
@@ -84,6 +99,15 @@ class Critic(TensorDictModuleBase):
         """Both advantage heads A_ζ1, A_ζ2 stacked: ``[2, ..., 1]``."""
         za = torch.cat([z, a], dim=-1)
         return torch.stack([net(za) for net in self.a_nets])
+
+    def behaviour_value(self, z: Tensor) -> Tensor:
+        """V_β(z): ``[..., 1]`` (a critic built with ``behaviour_value=True``)."""
+        if self.vb_net is None:
+            raise ValueError(
+                "Critic.behaviour_value: this critic has no V_β head; build it with "
+                "behaviour_value=True (config: model.behaviour_value=true)"
+            )
+        return self.vb_net(z)
 
     def value(self, z: Tensor) -> Tensor:
         """Terminal state value ``[..., 1]``: min (default) or mean of the two V heads."""

@@ -161,6 +161,9 @@ class MODIPLoss(LossModule):
       the gradient reaches the online encoder, as in TD-MPC2.
     * ``loss_value`` (Eq. (15)) -> V and A heads only: they see ``h(s_t)`` detached, so the
       AFU objective shapes the latent space only through Q.
+    * ``loss_behaviour_value`` (only with a V_β head, ``Critic(behaviour_value=True)``) -> V_β
+      only, on ``h(s_t)`` detached: MSE to ``r + gamma (1 - d) Vbar_β(hbar(s'))`` (n-step with
+      ``td_steps``), the value of the policy that made the data. Weighted by ``value_coef``.
     * The TD target (Eq. (9)) is computed without gradient from the EMA encoder and EMA V heads
       (``min`` of the two heads). ``d`` is ``terminated``: a truncated step still bootstraps.
 
@@ -261,8 +264,11 @@ class MODIPLoss(LossModule):
         self.reward_coef = reward_coef
         self.value_coef = value_coef
         self.termination_coef = termination_coef
-        if world_model.termination_head is not None:
-            self.out_keys = ["loss_termination", *_OUT_KEYS]
+        optional = {
+            "loss_termination": world_model.termination_head is not None,
+            "loss_behaviour_value": getattr(critic, "has_behaviour_value", False),
+        }
+        self.out_keys = [key for key, on in optional.items() if on] + _OUT_KEYS
         self.rho = rho
         self.rho_means, self.indicator_vs = rho_means, indicator_vs
         _check_reading(rho, rho_means, indicator_vs)
@@ -312,9 +318,17 @@ class MODIPLoss(LossModule):
         t = torch.arange(horizon, device=like.device, dtype=like.dtype)
         return self.rollout_coef**t / horizon
 
+    def _bootstrapped(self, reward: Tensor, alive: Tensor, bootstrap: Tensor) -> Tensor:
+        if self.td_steps > 1:
+            return _n_step_target(reward, alive, bootstrap, self.gamma, self.td_steps)
+        return reward + self.gamma * alive * bootstrap
+
     @torch.no_grad()
-    def _td_target(self, reward: Tensor, terminated: Tensor, next_z: Tensor) -> Tensor:
-        """TD target from the EMA-encoded next states ``next_z = hbar(s')``."""
+    def _td_target(
+        self, reward: Tensor, terminated: Tensor, next_z: Tensor
+    ) -> tuple[Tensor, Tensor | None]:
+        """TD targets from the EMA-encoded next states ``next_z = hbar(s')``: the critic's and,
+        with a V_β head, V_β's own (bootstrapped from its EMA copy)."""
         with self.target_critic_params.to_module(self.critic, preserve_module_state=False):
             if self.policy_coupled:
                 # first action of one chunk per next state: [B, T, 1, H_pi, A] -> [B, T, A]
@@ -322,11 +336,13 @@ class MODIPLoss(LossModule):
                 bootstrap = self.critic.q(next_z, next_action)
             else:
                 bootstrap = self.critic.v(next_z).min(0).values
+            behaviour = None
+            if getattr(self.critic, "has_behaviour_value", False):
+                behaviour = self.critic.behaviour_value(next_z)
         alive = 1 - terminated.to(reward.dtype)
-        if self.td_steps > 1:
-            return _n_step_target(reward, alive, bootstrap, self.gamma, self.td_steps)
         # Eq. (9): policy-independent TD target (coupled variant: Qbar(zbar', pi(zbar')) instead)
-        return reward + self.gamma * alive * bootstrap
+        target = self._bootstrapped(reward, alive, bootstrap)
+        return target, None if behaviour is None else self._bootstrapped(reward, alive, behaviour)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         if tensordict.ndim != 2:
@@ -346,7 +362,7 @@ class MODIPLoss(LossModule):
             self.target_world_model_params.to_module(self.world_model, preserve_module_state=False),
         ):
             next_z_target = self.world_model.encode(next_obs)  # hbar(s_{t+1}), [B, T, L]
-        target = self._td_target(reward, terminated, next_z_target)  # [B, T, 1]
+        target, behaviour_target = self._td_target(reward, terminated, next_z_target)  # [B, T, 1]
 
         with self.world_model_params.to_module(self.world_model, preserve_module_state=False):
             wm = self.world_model
@@ -380,6 +396,9 @@ class MODIPLoss(LossModule):
             z_sg = z.detach()
             value = self.critic.v(z_sg)  # [2, B, T, 1]
             advantage = self.critic.advantage(z_sg, action)
+            behaviour_value = None
+            if behaviour_target is not None:
+                behaviour_value = self.critic.behaviour_value(z_sg)
         # Eq. (10): Q regression to the TD target
         loss_q = (((q - target) ** 2).mean((0, 2)) * weights).sum()
         # Eq. (15): mean over the two heads of Eq. (11)
@@ -395,6 +414,13 @@ class MODIPLoss(LossModule):
         loss_value = (va.mean((0, 1, 3)) * weights).sum()
 
         extra = {}
+        if behaviour_value is not None:
+            # TD(0) evaluation of the data's behaviour: a regression, where AFU's loss above
+            # learns the best value the data's actions allow
+            behaviour_err = (behaviour_value - behaviour_target) ** 2
+            extra["loss_behaviour_value"] = (
+                self.value_coef * (behaviour_err.mean((0, 2)) * weights).sum()
+            )
         if term_err is not None:
             extra["loss_termination"] = (
                 self.termination_coef * (term_err.mean((0, 2)) * weights).sum()

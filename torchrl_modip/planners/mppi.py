@@ -32,7 +32,7 @@ from torchrl_modip.keys import require_key
 from torchrl_modip.modules import get_chunk_policy
 from torchrl_modip.planners.fused import FusedLatentRollout
 
-TERMINALS = ("value", "q", "none")
+TERMINALS = ("value", "behaviour_value", "q", "none")
 READOUTS = ("mean", "best", "sample")
 
 
@@ -127,8 +127,10 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             ``next_and_reward(z, a) -> (z', r)`` is used when present, and a
             ``termination_head`` with ``terminates(z) -> bool [...]`` (see ``termination``).
             Any object works.
-        critic: offers ``value(z) -> [..., 1]`` (terminal ``"value"``) and/or ``q(z, a)``
-            (terminal ``"q"``). Unused (may be ``None``) for terminal ``"none"``.
+        critic: offers ``value(z) -> [..., 1]`` (terminal ``"value"``),
+            ``behaviour_value(z)`` with ``has_behaviour_value`` (terminal
+            ``"behaviour_value"``) and/or ``q(z, a)`` (terminal ``"q"``). Unused (may be
+            ``None``) for terminal ``"none"``.
         action_spec: the env's action spec (a leaf, or a Composite holding ``action_key``; batch
             dims of a batched env are dropped). Bounded specs give the clamping bounds.
 
@@ -167,8 +169,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             the head (the paper's Eq. (6)).
         min_std, max_std: clamp of the Gaussian std (TD-MPC2: 0.05, 2).
         gamma: discount of Eq. (6).
-        terminal: ``"value"`` (V(z_H), Eq. (6)), ``"q"`` (Q(z_H, pi(z_H)) with the prior sampled
-            at every candidate's terminal latent, Eq. (1)) or ``"none"``.
+        terminal: ``"value"`` (V(z_H), Eq. (6)), ``"behaviour_value"`` (V_β(z_H), the value of
+            the data's behaviour, which a DP cloned from it follows: ranking its draws by
+            rewards plus V_β is one step of policy improvement over the DP), ``"q"``
+            (Q(z_H, pi(z_H)) with the prior sampled at every candidate's terminal latent,
+            Eq. (1)) or ``"none"``.
         readout: which sequence is executed. ``"mean"``: the final weighted mean of the elites
             (App. A). ``"best"``: the final iteration's highest-scoring candidate (Sec. 3: "the
             first action ... of the best sequence"). ``"sample"``: one elite drawn with its
@@ -258,6 +263,11 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             raise ValueError(f"readout must be one of {READOUTS}, got {readout!r}")
         if prior is None and (terminal == "q" or policy_only):
             raise ValueError("terminal='q' and policy_only=True need a prior")
+        if terminal == "behaviour_value" and not getattr(critic, "has_behaviour_value", False):
+            raise ValueError(
+                "terminal='behaviour_value' reads a V_β head: build the critic with "
+                "behaviour_value=True (config: model.behaviour_value=true)"
+            )
         if prior is not None and getattr(prior_condition, "reads_observation", False):
             if terminal == "q" or horizon > prior.chunk:
                 raise ValueError(
@@ -335,11 +345,12 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
             self._sample_chunks = torch.compile(
                 self._sample_chunks, dynamic=False, options={"fallback_random": True}
             )
+        value = "behaviour_value" if self.terminal == "behaviour_value" else "value"
         if self._fused is not None:
-            self._rollout, self._value = self._fused.rollout, self._fused.value
-            self._heads = self._fused.head_values
+            self._rollout, self._heads = self._fused.rollout, self._fused.head_values
+            self._value = self._fused.value if value == "value" else self.critic.behaviour_value
             return
-        self._rollout, self._value = self._protocol_rollout, getattr(self.critic, "value", None)
+        self._rollout, self._value = self._protocol_rollout, getattr(self.critic, value, None)
         self._heads = getattr(self.critic, "v", None)
         if self._compile:
             self._rollout = torch.compile(self._rollout, dynamic=False)
@@ -575,7 +586,7 @@ class DPGuidedMPPIPlanner(MPCPlannerBase):
         discounts = self.gamma ** torch.arange(len(rewards), device=rewards.device)
         # Eq. (6): sum_k gamma^k R(z_{t+k}, a_{t+k}) + gamma^H V(z_{t+H})
         ret, half_range = (discounts.unsqueeze(1) * rewards).sum(0), None
-        if self.terminal == "value":
+        if self.terminal in ("value", "behaviour_value"):
             end = self.gamma**self.horizon if alive is None else self.gamma**self.horizon * alive
             if self._needs_heads:
                 heads = self._heads(z).squeeze(-1).float()  # [2, R]

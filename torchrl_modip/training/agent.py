@@ -67,7 +67,9 @@ class MODIPAgent(nn.Module):
             simnorm_dim=m.simnorm_dim,
             termination=info.fails_by_termination if m.termination is None else m.termination,
         )
-        self.critic = Critic(m.latent_dim, action_dim, mlp_dim=m.mlp_dim)
+        self.critic = Critic(
+            m.latent_dim, action_dim, mlp_dim=m.mlp_dim, behaviour_value=m.behaviour_value
+        )
         self.condition = PolicyCondition(p.condition)
         cond_dim = self.condition.dim(m.latent_dim, obs_dim)
         if p.kind == "diffusion":

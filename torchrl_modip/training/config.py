@@ -117,6 +117,9 @@ class ModelConfig:
     simnorm_dim: int = _default(LatentWorldModel, "simnorm_dim")  # [D]
     # [TD-MPC2] a termination head; None: where the task fails by terminating (TaskInfo)
     termination: bool | None = None
+    # [ours] a V_β head (the data's behaviour value) beside the AFU heads: planner.terminal=
+    # behaviour_value reads it
+    behaviour_value: bool = False
 
 
 @dataclass(frozen=True)
@@ -163,7 +166,9 @@ class PlannerConfig:
     termination: bool = _default(DPGuidedMPPIPlanner, "termination")  # [TD-MPC2] read the head
     min_std: float = _default(DPGuidedMPPIPlanner, "min_std")  # [TD-MPC2] std clamp
     max_std: float = _default(DPGuidedMPPIPlanner, "max_std")  # [TD-MPC2]
-    terminal: Literal["value", "q", "none"] = _default(DPGuidedMPPIPlanner, "terminal")
+    terminal: Literal["value", "behaviour_value", "q", "none"] = _default(
+        DPGuidedMPPIPlanner, "terminal"
+    )
     readout: Literal["mean", "best", "sample"] = _default(DPGuidedMPPIPlanner, "readout")
     policy_only: bool = _default(DPGuidedMPPIPlanner, "policy_only")
     exploration_std: float = _default(DPGuidedMPPIPlanner, "exploration_std")  # [ours]
@@ -572,6 +577,11 @@ def _check_ranges(cfg: TrainConfig) -> None:
         )
     if p.min_std > p.max_std:
         raise ConfigError(f"planner.min_std: must be <= planner.max_std, got {p.min_std}")
+    if p.terminal == "behaviour_value" and not cfg.model.behaviour_value:
+        raise ConfigError(
+            "planner.terminal: behaviour_value reads the critic's V_β head, which this run does "
+            "not train; set model.behaviour_value=true"
+        )
     if cfg.policy.condition != "latent":  # the observation exists only at real states
         samples_imagined = {
             f"planner.horizon={p.horizon} > policy.chunk={cfg.policy.chunk}": (
