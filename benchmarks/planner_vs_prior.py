@@ -60,6 +60,10 @@ VARIANTS: dict[str, dict[str, object]] = {
     "behaviour": {"planner.terminal": "behaviour_value"},
     "behaviour_sample_norm": {"planner.readout": "sample", "planner.score_norm": True,
                               "planner.temperature": 0.5, "planner.terminal": "behaviour_value"},
+    # every proposal an elite with uniform weights, their mean executed: the DP's mean action,
+    # with no score at all (what averaging alone does)
+    "uniform_mean": {"planner.readout": "mean", "planner.temperature": 1e-9,
+                     "planner.num_elites": "num_samples"},
     # every proposal an elite, uniform weights, one executed: the DP alone by construction
     "uniform_draw": {"planner.readout": "sample", "planner.temperature": 1e-9,
                      "planner.num_elites": "num_samples"},
