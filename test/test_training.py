@@ -167,6 +167,8 @@ def test_competent_recipe_plans_from_the_dp_and_ramps_over_the_run():
     cfg = compose_cfg("recipe=competent", "online.total_steps=20000", "planner.num_samples=64")
     assert cfg.recipe == "competent" and default.recipe == "default"
     assert cfg.planner.num_prior_samples == cfg.planner.num_samples == 64
+    p = cfg.planner  # one draw executed, by weights on normalised scores
+    assert (p.readout, p.score_norm, p.temperature) == ("sample", True, 0.5)
     assert default.planner.num_prior_samples < default.planner.num_samples
     s = cfg.schedule
     assert (s.beta0, s.beta_final, s.beta_steps, s.lambda_steps) == (0.05, 0.5, 10_000, 10_000)

@@ -10,6 +10,8 @@ results_dir: benchmarks/results/hopper-medium
 dataset_fingerprint: e6b287d728f1476f
 # The kept results were made before optim.policy_step=any became the default (the DP then
 # trained on the first step of each slice): pinned so that the grid finishes as it began.
-modip: [preset=quick, recipe=competent, offline.model_steps=20000, optim.policy_step=first]
+# The kept results ran App. A's selection, recipe=competent's before one normalised elite:
+# pinned with it.
+modip: [preset=quick, recipe=competent, offline.model_steps=20000, optim.policy_step=first, planner.readout=mean, planner.score_norm=false, planner.temperature=0.01]
 # the kept re-reads ran their episodes one after another (evaluate num_envs=1)
 reread_num_envs: 1

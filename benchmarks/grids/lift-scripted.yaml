@@ -16,7 +16,9 @@ eval_every: 2500
 # "1.1 The DP ignored its condition").
 # The kept results were made before optim.policy_step=any became the default (the DP then
 # trained on the first step of each slice): pinned so that the grid finishes as it began.
-modip: [preset=quick, recipe=competent, optim.policy_step=first]
+# The kept results ran App. A's selection, recipe=competent's before one normalised elite:
+# pinned with it.
+modip: [preset=quick, recipe=competent, optim.policy_step=first, planner.readout=mean, planner.score_norm=false, planner.temperature=0.01]
 # RLPD's 5k random warm-up would be the whole budget; 1k leaves it 4k steps of its own policy.
 # finished as it began: RLPD at UTD 5 with 0/1 rewards and 2x256 critics (its runs are kept)
 rlpd: [utd=5, warmup=1000, reward_offset=0, "critic_hidden=[256,256]"]

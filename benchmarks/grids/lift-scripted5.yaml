@@ -13,7 +13,9 @@ dataset_fingerprint: b0f8f6289657fc6a
 # lift-scripted.yaml's budget and settings, but for the policy step.
 total_steps: 5000
 eval_every: 2500
-modip: [preset=quick, recipe=competent]
+# The kept results ran App. A's selection, recipe=competent's before one normalised elite:
+# pinned with it.
+modip: [preset=quick, recipe=competent, planner.readout=mean, planner.score_norm=false, planner.temperature=0.01]
 # finished as it began: RLPD at UTD 5 with 0/1 rewards and 2x256 critics (its runs are kept)
 rlpd: [utd=5, warmup=1000, reward_offset=0, "critic_hidden=[256,256]"]
 # the kept re-reads ran their episodes one after another (evaluate num_envs=1)

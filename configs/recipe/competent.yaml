@@ -1,6 +1,6 @@
 # @package _global_
 # Fine-tuning a DP cloned from competent data (D4RL medium/expert, proficient demos); measured on
-# hopper-medium (docs/design.md, "Recipes"). Two changes to the preset's settings:
+# hopper-medium (docs/design.md, "Recipes"). Three changes to the preset's settings:
 recipe: competent
 planner:
   # Every candidate comes from the DP. A world model and critic trained on one policy's data
@@ -10,6 +10,14 @@ planner:
   # With no Gaussian candidates left, iterations after the first rescore the same draws and
   # change nothing: the plan is the weighted mean (or one, per planner.readout) of the K best.
   num_prior_samples: ${planner.num_samples}
+  # One draw executed, chosen with weights on each state's normalised scores (TD-MPC2's τ = 0.5
+  # on its own scale): the one selection not below the DP alone at online step 0 on hopper- and
+  # halfcheetah-medium; App. A's elite mean averages a multimodal DP's draws into an action
+  # none of them is, and loses halfcheetah's gait (docs/results.md, "The planner against its
+  # prior at step 0").
+  readout: sample
+  score_norm: true
+  temperature: 0.5
 schedule:
   # The paper's shares (App. D): half of each batch stays offline. Both ramps span the whole
   # online run (the paper's span 200k of its 10^6 updates), not the first 2k updates as the
