@@ -57,7 +57,10 @@ def test_bad_override_one_line_subprocess(args, expected):
         (["preset=huge"], "Could not find 'preset/huge'"),
         (["ablation=nope"], "Could not find 'ablation/nope'"),
         (["task.name=nope"], "task.name: unknown task 'nope'"),
-        (["planner.terminal=x"], "planner.terminal: must be one of value, behaviour_value, q, none"),
+        (
+            ["planner.terminal=x"],
+            "planner.terminal: must be one of value, behaviour_value, q, none",
+        ),
         (["optim.lr=-1"], "optim.lr: must be > 0"),
         (["online.frames_per_batch=7"], "online.total_steps: must be a multiple"),
         (["=x"], "Could not override"),
