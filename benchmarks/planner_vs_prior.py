@@ -11,8 +11,8 @@ to check that selection cannot fall below the prior before any fine-tuning, and 
 run to read the planner against its own fine-tuned DP. ``out`` keeps every per-episode number.
 Episodes run together (``num_envs``, default all: one policy call per step), so a result is
 repeatable per call, as ``training.evaluate`` says.
-Reset seeds from 60000 are the evaluation range no setting was chosen on (the selection runs
-used 20000 + i).
+The step-0 readings in docs/results.md use reset seeds 60000 + i; recipe=competent's selection
+was chosen on them, so a final table of a run with that recipe reads another range.
 """
 
 from __future__ import annotations
